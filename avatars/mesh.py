@@ -1,0 +1,207 @@
+"""``SkinnedMesh``: triangles, skinning influences and appearance, immutable."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+
+from motions._validate import as_array, frozen
+
+#: Weights of a vertex must sum to 1 within this (DESIGN.md, "Skinning").
+WEIGHT_SUM_TOLERANCE = 1e-6
+INFLUENCES = 4
+
+
+class MeshError(ValueError):
+    """A skinned mesh's arrays are inconsistent (shape, index range, weights, NaN)."""
+
+
+def normalize_weights(joints, weights) -> tuple[np.ndarray, np.ndarray]:
+    """Influences ready for :class:`SkinnedMesh` and glTF: weights ``(V, 4)`` rescaled to
+    sum to exactly 1 in float32, sorted largest first, unused slots pointing at joint 0
+    with weight 0. Negative weights are clipped to 0 first.
+
+    Raises MeshError when a vertex has no positive weight at all (it would be left
+    unskinned: name the vertices rather than guess a joint for them).
+    """
+    joints = np.asarray(joints)
+    w = np.clip(np.asarray(weights, dtype=np.float64), 0.0, None)
+    if joints.shape != w.shape or w.ndim != 2 or w.shape[1] != INFLUENCES:
+        raise MeshError(f"joints {joints.shape} and weights {w.shape}: expected two (V, 4) arrays")
+    total = w.sum(axis=1)
+    empty = np.flatnonzero(total <= 0)
+    if len(empty):
+        raise MeshError(f"weights: {len(empty)} vertices have no positive weight "
+                        f"(first: vertex {int(empty[0])}); every vertex needs an influence")
+    w = w / total[:, None]
+    order = np.argsort(-w, axis=1, kind="stable")
+    w = np.take_along_axis(w, order, axis=1)
+    j = np.take_along_axis(joints.astype(np.int64), order, axis=1)
+    j[w == 0] = 0
+    w32 = w.astype(np.float32)
+    # Put the float32 rounding residue on the largest weight so sums are 1 to ~1 ulp.
+    w32[:, 0] = (1.0 - w32[:, 1:].astype(np.float64).sum(axis=1)).astype(np.float32)
+    return j.astype(np.uint16), w32
+
+
+@dataclass(frozen=True, eq=False)
+class SkinnedMesh:
+    """A triangle mesh bound to a skeleton by linear-blend skinning.
+
+    vertices: (V, 3) float32 metres, in the bind pose.
+    faces: (F, 3) uint32 vertex indices, counter-clockwise seen from outside.
+    joints: (V, 4) uint16 joint indices into the skeleton.
+    weights: (V, 4) float32, non-negative, each row summing to 1 within 1e-6.
+    inverse_bind: (J, 4, 4) float32 inverse bind matrices, column-vector convention.
+    normals: (V, 3) float32 unit normals; None computes area-weighted vertex normals.
+    colors: (V, 4) uint8 RGBA vertex colours (sRGB), or None.
+    uv: (V, 2) float32 texture coordinates (glTF convention: origin top-left), or None.
+    texture: (H, W, 3 or 4) uint8 base-colour image (sRGB), or None; needs ``uv``.
+    base_color: (4,) float RGBA factor in [0, 1] multiplied into the colour.
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    joints: np.ndarray
+    weights: np.ndarray
+    inverse_bind: np.ndarray
+    normals: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    base_color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+
+    def __post_init__(self):
+        E = MeshError
+        v = as_array(E, "vertices", self.vertices, np.float32, (None, 3))
+        n_v = len(v)
+        if n_v == 0:
+            raise E("vertices: a mesh needs at least one vertex, got 0")
+        f = as_array(E, "faces", self.faces, np.int64, (None, 3))
+        if len(f) == 0:
+            raise E("faces: a mesh needs at least one triangle, got 0")
+        if f.min() < 0 or f.max() >= n_v:
+            bad = np.argwhere((f < 0) | (f >= n_v))[0]
+            raise E(f"faces[{bad[0]}] refers to vertex {int(f[tuple(bad)])}, "
+                    f"outside 0..{n_v - 1}")
+        ib = as_array(E, "inverse_bind", self.inverse_bind, np.float64, (None, 4, 4))
+        n_j = len(ib)
+        if n_j == 0 or n_j > 65535:
+            raise E(f"inverse_bind: expected 1..65535 joints, got {n_j}")
+        bottom = np.abs(ib[:, 3, :] - [0, 0, 0, 1]).max(axis=1)
+        if np.any(bottom > 1e-5):
+            k = int(np.argmax(bottom))
+            raise E(f"inverse_bind[{k}]: last row is {ib[k, 3].tolist()}, expected [0, 0, 0, 1]")
+        jt = as_array(E, "joints", self.joints, np.int64, (n_v, 4))
+        if jt.min() < 0 or jt.max() >= n_j:
+            bad = np.argwhere((jt < 0) | (jt >= n_j))[0]
+            raise E(f"joints: vertex {bad[0]} uses joint {int(jt[tuple(bad)])}, outside "
+                    f"0..{n_j - 1} (the skin has {n_j} joints)")
+        w = as_array(E, "weights", self.weights, np.float32, (n_v, 4))
+        if w.min() < 0:
+            bad = np.argwhere(w < 0)[0]
+            raise E(f"weights: vertex {bad[0]} has negative weight {float(w[tuple(bad)]):.6g}")
+        sums = w.astype(np.float64).sum(axis=1)
+        off = np.abs(sums - 1.0) > WEIGHT_SUM_TOLERANCE
+        if np.any(off):
+            k = int(np.flatnonzero(off)[0])
+            raise E(f"weights: vertex {k} sums to {sums[k]:.9g}, expected 1 within "
+                    f"{WEIGHT_SUM_TOLERANCE:g} ({int(off.sum())} vertices in all); "
+                    f"avatars.mesh.normalize_weights renormalises")
+        normals = self.normals
+        if normals is not None:
+            normals = as_array(E, "normals", normals, np.float64, (n_v, 3))
+            length = np.linalg.norm(normals, axis=1)
+            if np.any(length < 1e-8):
+                k = int(np.argmax(length < 1e-8))
+                raise E(f"normals: vertex {k} has a zero normal")
+            normals = frozen((normals / length[:, None]).astype(np.float32))
+        colors = self.colors
+        if colors is not None:
+            colors = np.asarray(colors)
+            if colors.ndim == 2 and colors.shape[1] == 3:
+                colors = np.concatenate([colors, np.full((len(colors), 1), 255, colors.dtype)], 1)
+            if np.issubdtype(colors.dtype, np.floating):
+                raise E("colors: expected uint8 RGBA (0..255), got floats")
+            colors = as_array(E, "colors", colors, np.int64, (n_v, 4))
+            if colors.min() < 0 or colors.max() > 255:
+                raise E(f"colors: values must lie in 0..255, got {colors.min()}..{colors.max()}")
+            colors = frozen(colors.astype(np.uint8))
+        uv = self.uv
+        if uv is not None:
+            uv = frozen(as_array(E, "uv", uv, np.float32, (n_v, 2)))
+        tex = self.texture
+        if tex is not None:
+            tex = np.asarray(tex)
+            if tex.dtype != np.uint8 or tex.ndim != 3 or tex.shape[2] not in (3, 4) \
+                    or tex.shape[0] == 0 or tex.shape[1] == 0:
+                raise E(f"texture: expected a (H, W, 3 or 4) uint8 image, got {tex.dtype} {tex.shape}")
+            if uv is None:
+                raise E("texture: a texture needs texture coordinates (uv)")
+            tex = frozen(tex)
+        bc = as_array(E, "base_color", self.base_color, np.float64, (4,))
+        if bc.min() < 0 or bc.max() > 1:
+            raise E(f"base_color: components must lie in [0, 1], got {bc.tolist()}")
+        set_ = object.__setattr__
+        set_(self, "vertices", frozen(v))
+        set_(self, "faces", frozen(f.astype(np.uint32)))
+        set_(self, "joints", frozen(jt.astype(np.uint16)))
+        set_(self, "weights", frozen(w))
+        set_(self, "inverse_bind", frozen(ib.astype(np.float32)))
+        set_(self, "normals", normals)
+        set_(self, "colors", colors)
+        set_(self, "uv", uv)
+        set_(self, "texture", tex)
+        set_(self, "base_color", tuple(float(c) for c in bc))
+
+    def __repr__(self) -> str:
+        return (f"SkinnedMesh({self.vertex_count} vertices, {self.face_count} faces, "
+                f"{self.joint_count} joints)")
+
+    @property
+    def vertex_count(self) -> int:
+        return int(self.vertices.shape[0])
+
+    @property
+    def face_count(self) -> int:
+        return int(self.faces.shape[0])
+
+    @property
+    def joint_count(self) -> int:
+        return int(self.inverse_bind.shape[0])
+
+    @cached_property
+    def vertex_normals(self) -> np.ndarray:
+        """(V, 3) float32 unit normals: the stored ones, or area-weighted face normals
+        summed per vertex (vertices in no face get +Y)."""
+        if self.normals is not None:
+            return self.normals
+        v = self.vertices.astype(np.float64)
+        tri = v[self.faces]
+        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        acc = np.zeros_like(v)
+        for k in range(3):
+            np.add.at(acc, self.faces[:, k], fn)
+        length = np.linalg.norm(acc, axis=1)
+        acc[length < 1e-20] = (0.0, 1.0, 0.0)
+        length[length < 1e-20] = 1.0
+        return frozen((acc / length[:, None]).astype(np.float32))
+
+    @cached_property
+    def bounds(self) -> np.ndarray:
+        """(2, 3) float64: min and max corner in metres."""
+        return frozen(np.stack([self.vertices.min(0), self.vertices.max(0)]).astype(np.float64))
+
+    @cached_property
+    def max_influences(self) -> int:
+        """The largest number of non-zero weights on any vertex (0..4)."""
+        return int((self.weights > 0).sum(axis=1).max())
+
+    def to_trimesh(self):
+        """The triangles as a ``trimesh.Trimesh`` (no processing, no merging)."""
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices.astype(np.float64), self.faces, process=False,
+                               validate=False)

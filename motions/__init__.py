@@ -1,0 +1,12 @@
+"""Kinematics: skeletons, clips, quaternion math, forward kinematics.
+
+Depends on nothing above it (see DESIGN.md): ``avatars``, ``capture`` and
+``runtime`` import ``motions``, never the reverse.
+"""
+
+from . import quat
+from .clip import Clip, ClipError
+from .kinematics import forward_kinematics
+from .skeleton import Skeleton, SkeletonError
+
+__all__ = ["Clip", "ClipError", "Skeleton", "SkeletonError", "forward_kinematics", "quat"]
