@@ -39,10 +39,10 @@ def normalize_weights(joints, weights) -> tuple[np.ndarray, np.ndarray]:
     order = np.argsort(-w, axis=1, kind="stable")
     w = np.take_along_axis(w, order, axis=1)
     j = np.take_along_axis(joints.astype(np.int64), order, axis=1)
-    j[w == 0] = 0
     w32 = w.astype(np.float32)
     # Put the float32 rounding residue on the largest weight so sums are 1 to ~1 ulp.
     w32[:, 0] = (1.0 - w32[:, 1:].astype(np.float64).sum(axis=1)).astype(np.float32)
+    j[w32 == 0] = 0
     return j.astype(np.uint16), w32
 
 

@@ -18,7 +18,7 @@ def tube_avatar(rings: int = 24, segments: int = 16, joints: int = 4, height: fl
     a chain of ``joints`` joints along +Y (``joint0`` the root at the base).
 
     Each vertex is weighted between the two joints nearest in height (linear falloff),
-    coloured by height, and mapped to a 2x2-pixel-per-ring gradient texture.
+    coloured by height, and mapped to a 64x4 gradient texture.
     """
     if rings < 2 or segments < 3 or joints < 1:
         raise ValueError(f"tube_avatar: need rings >= 2, segments >= 3, joints >= 1; "
@@ -68,8 +68,8 @@ def tube_avatar(rings: int = 24, segments: int = 16, joints: int = 4, height: fl
                        np.full_like(h, 255)], -1).round().astype(np.uint8)
     uv = np.stack([np.concatenate([np.tile(theta / (2 * np.pi), rings), [0.5, 0.5]]),
                    1.0 - h], -1)
-    texture = np.zeros((rings * 2, 2, 3), np.uint8)
-    texture[..., 0] = np.linspace(255, 0, rings * 2, dtype=np.float64)[:, None].astype(np.uint8)
+    texture = np.zeros((64, 4, 3), np.uint8)
+    texture[..., 0] = np.linspace(255, 0, 64)[:, None].astype(np.uint8)
     texture[..., 2] = 128
 
     normals = verts.copy()

@@ -25,14 +25,15 @@ def as_array(error: type[ValueError], field: str, value, dtype, shape: tuple) ->
         raise error(f"{field}: not an array ({exc})") from None
     if a.dtype == object or not (np.issubdtype(a.dtype, np.number) or a.dtype == bool):
         raise error(f"{field}: expected numbers, got dtype {a.dtype}")
-    want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
+    want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + \
+        ("," if len(shape) == 1 else "") + ")"
     if a.ndim != len(shape) or any(s is not None and s != n for s, n in zip(shape, a.shape)):
         raise error(f"{field}: expected shape {want}, got {a.shape}")
     if np.issubdtype(a.dtype, np.floating) or np.issubdtype(dtype, np.floating):
         bad = ~np.isfinite(a.astype(np.float64, copy=False))
         if np.any(bad):
             idx = tuple(int(i) for i in np.argwhere(bad)[0])
-            raise error(f"{field}: non-finite value {a[idx]!r} at index {idx} "
+            raise error(f"{field}: non-finite value {float(a[idx])} at index {idx} "
                         f"({int(bad.sum())} in all)")
     if np.issubdtype(dtype, np.integer) and not np.issubdtype(a.dtype, np.integer):
         if a.size and np.any(a != np.round(a)):

@@ -1,0 +1,879 @@
+"""glTF 2.0 interchange for avatars and clips (pygltflib).
+
+``write(path, avatar, clips)`` writes one skinned mesh, its skin (inverse bind
+matrices, ``JOINTS_0`` unsigned short, ``WEIGHTS_0`` float summing to 1), the skeleton
+as a node hierarchy with rest TRS, vertex colours and/or an embedded PNG base-colour
+texture, and one animation per clip (LINEAR rotation channels for every joint, a
+translation channel for the root). GLB when the suffix is ``.glb``, ``.gltf`` + ``.bin``
+otherwise. Avatar metadata and clip settings go into ``extras``.
+
+``read(path)`` reads our own files exactly and third-party rigged characters: unnamed
+joints get stable names from their node index, transforms of the nodes above the
+skeleton are applied, node scales are baked into the rest pose, and the mesh is
+re-bound so that its stored vertices are what the rest pose shows (the skinned
+result is unchanged). Weights that do not sum to 1 are renormalised, as Blender does.
+What was changed on import is recorded in ``avatar.meta["import"]``.
+
+Colour convention: ``SkinnedMesh.colors`` are sRGB bytes (what a camera records);
+glTF's ``COLOR_0`` is linear, so it is written as float linear RGBA and converted back.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import os
+import struct
+import warnings
+from dataclasses import dataclass
+from io import BytesIO
+from pathlib import Path
+
+import numpy as np
+import pygltflib as gl
+
+from motions import Clip, Skeleton, quat
+from motions.skeleton import sanitize_name
+
+from .avatar import Avatar
+from .mesh import INFLUENCES, WEIGHT_SUM_TOLERANCE, SkinnedMesh, normalize_weights
+
+GENERATOR = "rapid-avatar"
+EXTRAS_KEY = "rapid_avatar"
+FORMAT = 1
+
+_FLOAT, _UBYTE, _USHORT, _UINT = 5126, 5121, 5123, 5125
+_COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
+              5125: np.uint32, 5126: np.float32}
+_NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
+_ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
+_SUPPORTED_EXTENSIONS: frozenset[str] = frozenset()
+
+
+class GltfError(ValueError):
+    """A glTF file is corrupt, truncated, or uses something we cannot represent."""
+
+
+class GltfWarning(UserWarning):
+    """Something in a glTF file was changed or dropped on import."""
+
+
+# --------------------------------------------------------------------------- colour
+
+
+def _srgb_to_linear(c: np.ndarray) -> np.ndarray:
+    c = np.asarray(c, np.float64)
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _linear_to_srgb(c: np.ndarray) -> np.ndarray:
+    c = np.clip(np.asarray(c, np.float64), 0.0, 1.0)
+    return np.where(c <= 0.0031308, c * 12.92, 1.055 * c ** (1 / 2.4) - 0.055)
+
+
+# --------------------------------------------------------------------------- writing
+
+
+class _Buffer:
+    """Builds the one binary buffer of a file: 4-byte aligned views and accessors."""
+
+    def __init__(self, doc: gl.GLTF2):
+        self.doc = doc
+        self.chunks: list[bytes] = []
+        self.size = 0
+
+    def view(self, data: bytes, target: int | None = None) -> int:
+        pad = (-self.size) % 4
+        if pad:
+            self.chunks.append(b"\0" * pad)
+            self.size += pad
+        self.doc.bufferViews.append(gl.BufferView(buffer=0, byteOffset=self.size,
+                                                  byteLength=len(data), target=target))
+        self.chunks.append(data)
+        self.size += len(data)
+        return len(self.doc.bufferViews) - 1
+
+    def accessor(self, array: np.ndarray, component: int, kind: str, *,
+                 target: int | None = None, normalized: bool = False,
+                 minmax: bool = False) -> int:
+        array = np.ascontiguousarray(array, dtype=_COMPONENT[component])
+        count = len(array)
+        view = self.view(array.tobytes(), target)
+        flat = array.reshape(count, -1)
+        acc = gl.Accessor(bufferView=view, componentType=component, count=count, type=kind,
+                          normalized=True if normalized else None)
+        if minmax:
+            acc.min = flat.min(axis=0).tolist()
+            acc.max = flat.max(axis=0).tolist()
+        self.doc.accessors.append(acc)
+        return len(self.doc.accessors) - 1
+
+    def blob(self) -> bytes:
+        data = b"".join(self.chunks)
+        return data + b"\0" * ((-len(data)) % 4)
+
+
+def _png_bytes(image: np.ndarray) -> bytes:
+    from PIL import Image
+
+    out = BytesIO()
+    Image.fromarray(image).save(out, format="PNG")
+    return out.getvalue()
+
+
+def _build(avatar: Avatar, clips) -> tuple[gl.GLTF2, bytes]:
+    mesh, skel = avatar.mesh, avatar.skeleton
+    j = skel.joint_count
+    doc = gl.GLTF2(asset=gl.Asset(version="2.0", generator=f"{GENERATOR} {_version()}"))
+    buf = _Buffer(doc)
+
+    for i in range(j):
+        doc.nodes.append(gl.Node(name=skel.names[i],
+                                 translation=skel.rest_translation[i].tolist(),
+                                 rotation=skel.rest_rotation[i].tolist(),
+                                 children=list(skel.children[i]) or None))
+    mesh_node = j
+    doc.nodes.append(gl.Node(name="avatar", mesh=0, skin=0))
+    doc.scenes.append(gl.Scene(nodes=list(skel.roots) + [mesh_node]))
+    doc.scene = 0
+
+    ibm = buf.accessor(np.transpose(mesh.inverse_bind, (0, 2, 1)), _FLOAT, "MAT4")
+    doc.skins.append(gl.Skin(joints=list(range(j)), inverseBindMatrices=ibm,
+                             skeleton=skel.roots[0] if len(skel.roots) == 1 else None))
+
+    attrs = gl.Attributes(
+        POSITION=buf.accessor(mesh.vertices, _FLOAT, "VEC3", target=_ARRAY_BUFFER, minmax=True),
+        NORMAL=buf.accessor(mesh.vertex_normals, _FLOAT, "VEC3", target=_ARRAY_BUFFER),
+        JOINTS_0=buf.accessor(mesh.joints, _USHORT, "VEC4", target=_ARRAY_BUFFER),
+        WEIGHTS_0=buf.accessor(mesh.weights, _FLOAT, "VEC4", target=_ARRAY_BUFFER),
+    )
+    if mesh.colors is not None:
+        rgba = mesh.colors.astype(np.float64) / 255.0
+        rgba[:, :3] = _srgb_to_linear(rgba[:, :3])
+        attrs.COLOR_0 = buf.accessor(rgba, _FLOAT, "VEC4", target=_ARRAY_BUFFER)
+    pbr = gl.PbrMetallicRoughness(baseColorFactor=list(mesh.base_color), metallicFactor=0.0,
+                                  roughnessFactor=1.0)
+    if mesh.uv is not None:
+        attrs.TEXCOORD_0 = buf.accessor(mesh.uv, _FLOAT, "VEC2", target=_ARRAY_BUFFER)
+    if mesh.texture is not None:
+        image_view = buf.view(_png_bytes(mesh.texture))
+        doc.images.append(gl.Image(bufferView=image_view, mimeType="image/png"))
+        doc.samplers.append(gl.Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
+        doc.textures.append(gl.Texture(sampler=0, source=0))
+        pbr.baseColorTexture = gl.TextureInfo(index=0)
+    doc.materials.append(gl.Material(name="skin", pbrMetallicRoughness=pbr, doubleSided=False))
+    indices = buf.accessor(mesh.faces.reshape(-1), _UINT, "SCALAR", target=_ELEMENT_ARRAY_BUFFER)
+    doc.meshes.append(gl.Mesh(name="avatar", primitives=[
+        gl.Primitive(attributes=attrs, indices=indices, material=0, mode=4)]))
+
+    for k, clip in enumerate(clips):
+        _add_animation(doc, buf, skel, clip, k)
+
+    doc.extras = {EXTRAS_KEY: {"format": FORMAT, "meta": dict(avatar.meta)}}
+    blob = buf.blob()
+    doc.buffers.append(gl.Buffer(byteLength=len(blob)))
+    return doc, blob
+
+
+def _add_animation(doc: gl.GLTF2, buf: _Buffer, skel: Skeleton, clip: Clip, k: int) -> None:
+    if not isinstance(clip, Clip):
+        raise TypeError(f"clips[{k}]: expected a motions.Clip, got {type(clip).__name__}")
+    if clip.skeleton.topology_difference(skel) is not None:
+        raise GltfError(f"clip {clip.name!r} animates another skeleton: "
+                        f"{clip.skeleton.topology_difference(skel)}")
+    times = buf.accessor(clip.times, _FLOAT, "SCALAR", minmax=True)
+    samplers, channels = [], []
+    for i in range(skel.joint_count):
+        out = buf.accessor(clip.rotations[:, i], _FLOAT, "VEC4")
+        samplers.append(gl.AnimationSampler(input=times, output=out, interpolation="LINEAR"))
+        channels.append(gl.AnimationChannel(sampler=len(samplers) - 1,
+                                            target=gl.AnimationChannelTarget(node=i, path="rotation")))
+    out = buf.accessor(clip.root_translation, _FLOAT, "VEC3")
+    samplers.append(gl.AnimationSampler(input=times, output=out, interpolation="LINEAR"))
+    channels.append(gl.AnimationChannel(sampler=len(samplers) - 1,
+                                        target=gl.AnimationChannelTarget(node=0, path="translation")))
+    extras = {EXTRAS_KEY: {"fps": clip.fps}}
+    if clip.contacts is not None:
+        extras[EXTRAS_KEY]["contacts"] = clip.contacts.astype(int).tolist()
+    doc.animations.append(gl.Animation(name=clip.name, samplers=samplers, channels=channels,
+                                       extras=extras))
+
+
+def to_glb_bytes(avatar: Avatar, clips=()) -> bytes:
+    """The GLB file that :func:`write` would write, as bytes."""
+    doc, blob = _build(avatar, tuple(clips))
+    doc.set_binary_blob(blob)
+    return b"".join(doc.save_to_bytes())
+
+
+def write(path, avatar: Avatar, clips=(), *, binary: bool | None = None) -> Path:
+    """Write ``avatar`` (and ``clips``, each animating ``avatar.skeleton``) to ``path``.
+
+    binary: GLB (one file) or ``.gltf`` + ``.bin``; by default from the suffix
+        (``.glb`` -> binary). The file appears in one rename: never half-written.
+    Returns the path written.
+    """
+    if not isinstance(avatar, Avatar):
+        raise TypeError(f"avatar: expected an avatars.Avatar, got {type(avatar).__name__}")
+    path = Path(path)
+    if binary is None:
+        binary = path.suffix.lower() != ".gltf"
+    if binary:
+        _atomic_write(path, to_glb_bytes(avatar, clips))
+        return path
+    doc, blob = _build(avatar, tuple(clips))
+    bin_path = path.with_suffix(".bin")
+    doc.buffers[0].uri = bin_path.name
+    _atomic_write(bin_path, blob)
+    _atomic_write(path, doc.gltf_to_json().encode("utf-8"))
+    return path
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("rapid-avatar")
+    except PackageNotFoundError:
+        return "dev"
+
+
+# --------------------------------------------------------------------------- reading
+
+
+@dataclass
+class _Doc:
+    """A parsed glTF document with its binary buffers resolved."""
+
+    doc: gl.GLTF2
+    buffers: list[bytes]
+    name: str
+
+    def fail(self, what: str) -> GltfError:
+        return GltfError(f"{self.name}: {what}")
+
+    def view_bytes(self, index: int) -> tuple[bytes, int, int | None]:
+        try:
+            v = self.doc.bufferViews[index]
+            data = self.buffers[v.buffer]
+        except (IndexError, TypeError):
+            raise self.fail(f"bufferView {index} or its buffer does not exist") from None
+        start = v.byteOffset or 0
+        if start + v.byteLength > len(data):
+            raise self.fail(f"bufferView {index} spans bytes {start}..{start + v.byteLength} "
+                            f"but buffer {v.buffer} has only {len(data)} bytes (truncated?)")
+        return data, start, v.byteStride
+
+    def accessor(self, index: int) -> np.ndarray:
+        """Accessor ``index`` as an (count, ncomp) array (float64 when normalised)."""
+        try:
+            acc = self.doc.accessors[index]
+        except (IndexError, TypeError):
+            raise self.fail(f"accessor {index} does not exist") from None
+        if acc.componentType not in _COMPONENT or acc.type not in _NCOMP:
+            raise self.fail(f"accessor {index} has unknown componentType/type "
+                            f"{acc.componentType}/{acc.type}")
+        dtype = np.dtype(_COMPONENT[acc.componentType]).newbyteorder("<")
+        ncomp, count = _NCOMP[acc.type], acc.count
+        if acc.bufferView is None:
+            out = np.zeros((count, ncomp), dtype)
+        else:
+            data, start, stride = self.view_bytes(acc.bufferView)
+            start += acc.byteOffset or 0
+            elem = dtype.itemsize * ncomp
+            stride = stride or elem
+            need = start + stride * (count - 1) + elem if count else start
+            view_end = (self.doc.bufferViews[acc.bufferView].byteOffset or 0) + \
+                self.doc.bufferViews[acc.bufferView].byteLength
+            if need > view_end:
+                raise self.fail(f"accessor {index} needs bytes up to {need} but its bufferView "
+                                f"ends at {view_end}")
+            if stride == elem:
+                out = np.frombuffer(data, dtype, count * ncomp, start).reshape(count, ncomp)
+            else:
+                raw = np.frombuffer(data, np.uint8, stride * (count - 1) + elem, start)
+                rows = np.lib.stride_tricks.as_strided(raw, (count, elem), (stride, 1))
+                out = np.ascontiguousarray(rows).view(dtype).reshape(count, ncomp)
+        if acc.sparse is not None:
+            out = out.copy()
+            sp = acc.sparse
+            idx_acc = gl.Accessor(bufferView=sp.indices.bufferView,
+                                  byteOffset=sp.indices.byteOffset,
+                                  componentType=sp.indices.componentType, count=sp.count,
+                                  type="SCALAR")
+            val_acc = gl.Accessor(bufferView=sp.values.bufferView, byteOffset=sp.values.byteOffset,
+                                  componentType=acc.componentType, count=sp.count, type=acc.type)
+            self.doc.accessors.extend([idx_acc, val_acc])
+            ii = self.accessor(len(self.doc.accessors) - 2)[:, 0].astype(np.int64)
+            vals = self.accessor(len(self.doc.accessors) - 1)
+            del self.doc.accessors[-2:]
+            if ii.size and (ii.min() < 0 or ii.max() >= count):
+                raise self.fail(f"accessor {index}: sparse index outside 0..{count - 1}")
+            out[ii] = vals
+        if acc.normalized:
+            info = np.iinfo(dtype)
+            out = np.maximum(out.astype(np.float64) / info.max, -1.0)
+        if np.issubdtype(out.dtype, np.floating) and not np.all(np.isfinite(out)):
+            raise self.fail(f"accessor {index} contains NaN or infinity")
+        return out
+
+
+def _parse(data: bytes, name: str, base: Path | None) -> _Doc:
+    """Parse GLB or glTF JSON bytes; resolve buffers (GLB chunk, data URI, file)."""
+    bin_chunk = None
+    if data[:4] == b"glTF":
+        if len(data) < 20:
+            raise GltfError(f"{name}: truncated GLB header ({len(data)} bytes)")
+        magic, version, length = struct.unpack_from("<4sII", data, 0)
+        if version != 2:
+            raise GltfError(f"{name}: GLB version {version}, expected 2")
+        if length != len(data):
+            raise GltfError(f"{name}: GLB header says {length} bytes but the file has "
+                            f"{len(data)} (truncated or padded)")
+        offset, chunks = 12, []
+        while offset < length:
+            if offset + 8 > length:
+                raise GltfError(f"{name}: truncated GLB chunk header at byte {offset}")
+            clen, ctype = struct.unpack_from("<II", data, offset)
+            if offset + 8 + clen > length:
+                raise GltfError(f"{name}: GLB chunk at byte {offset} claims {clen} bytes, "
+                                f"only {length - offset - 8} remain (truncated)")
+            chunks.append((ctype, data[offset + 8: offset + 8 + clen]))
+            offset += 8 + clen
+        if not chunks or chunks[0][0] != 0x4E4F534A:
+            raise GltfError(f"{name}: GLB has no JSON chunk first")
+        text = chunks[0][1]
+        bin_chunk = next((c for t, c in chunks[1:] if t == 0x004E4942), None)
+    else:
+        text = data
+    try:
+        obj = json.loads(text.decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise GltfError(f"{name}: not a glTF file (JSON does not parse: {exc})") from None
+    if not isinstance(obj, dict) or not isinstance(obj.get("asset"), dict):
+        raise GltfError(f"{name}: not a glTF file (no 'asset' object)")
+    if not str(obj["asset"].get("version", "")).startswith("2."):
+        raise GltfError(f"{name}: glTF version {obj['asset'].get('version')!r}, expected 2.x")
+    missing = set(obj.get("extensionsRequired", [])) - _SUPPORTED_EXTENSIONS
+    if missing:
+        raise GltfError(f"{name}: requires unsupported extensions {sorted(missing)}")
+    try:
+        doc = gl.GLTF2.from_json(json.dumps(obj), infer_missing=True)
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise GltfError(f"{name}: malformed glTF JSON ({exc})") from None
+    buffers = []
+    for i, b in enumerate(doc.buffers):
+        if b.uri is None:
+            if bin_chunk is None:
+                raise GltfError(f"{name}: buffer {i} has no uri and there is no GLB BIN chunk")
+            raw = bin_chunk
+        elif b.uri.startswith("data:"):
+            try:
+                raw = base64.b64decode(b.uri.split(",", 1)[1], validate=True)
+            except (IndexError, ValueError):
+                raise GltfError(f"{name}: buffer {i} has a malformed data URI") from None
+        else:
+            if base is None:
+                raise GltfError(f"{name}: buffer {i} refers to external file {b.uri!r}")
+            target = (base / b.uri).resolve()
+            try:
+                raw = target.read_bytes()
+            except OSError as exc:
+                raise GltfError(f"{name}: cannot read buffer {i} from {b.uri!r} ({exc.strerror})") \
+                    from None
+        if len(raw) < b.byteLength:
+            raise GltfError(f"{name}: buffer {i} should have {b.byteLength} bytes, found "
+                            f"{len(raw)} (truncated)")
+        buffers.append(raw)
+    return _Doc(doc, buffers, name)
+
+
+def _local_matrix(node: gl.Node) -> np.ndarray:
+    if node.matrix is not None:
+        return np.asarray(node.matrix, np.float64).reshape(4, 4).T
+    t = node.translation if node.translation is not None else (0.0, 0.0, 0.0)
+    r = node.rotation if node.rotation is not None else (0.0, 0.0, 0.0, 1.0)
+    s = node.scale if node.scale is not None else (1.0, 1.0, 1.0)
+    return quat.compose_trs(t, quat.normalize(r), s)
+
+
+def _node_parents(d: _Doc) -> np.ndarray:
+    parents = np.full(len(d.doc.nodes), -1, np.int64)
+    for i, n in enumerate(d.doc.nodes):
+        for c in n.children or []:
+            if not 0 <= c < len(parents) or parents[c] >= 0:
+                raise d.fail(f"node {i} lists child {c}, which does not exist or has two parents")
+            parents[c] = i
+    return parents
+
+
+def _depths(parents: np.ndarray) -> np.ndarray:
+    depth = np.full(len(parents), -1, np.int64)
+    for i in range(len(parents)):
+        chain, k = [], i
+        while k >= 0 and depth[k] < 0:
+            chain.append(k)
+            k = parents[k]
+            if len(chain) > len(parents):
+                raise GltfError("node hierarchy has a cycle")
+        base = -1 if k < 0 else depth[k]
+        for m in reversed(chain):
+            base += 1
+            depth[m] = base
+    return depth
+
+
+def _world_matrices(d: _Doc, parents: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """(..., Nn, 4, 4) world matrices of all nodes from local ones (parents first)."""
+    order = np.argsort(_depths(parents), kind="stable")
+    world = np.empty_like(local)
+    for i in order:
+        p = parents[i]
+        world[..., i, :, :] = local[..., i, :, :] if p < 0 else world[..., p, :, :] @ local[..., i, :, :]
+    return world
+
+
+def _rigid(world: np.ndarray, what: str, d: _Doc) -> tuple[np.ndarray, np.ndarray, float]:
+    """Positions (..., 3), rotations (..., 4) of world matrices, and the largest
+    relative deviation of their scale from uniform."""
+    t, r, s = quat.decompose_trs(world)
+    if np.any(s <= 0):
+        raise d.fail(f"{what}: a mirrored (negative-scale) joint transform is not supported")
+    spread = float(np.max(np.abs(s / s.mean(axis=-1, keepdims=True) - 1.0))) if s.size else 0.0
+    return t, r, spread
+
+
+def _unique_names(raw: list[str | None], nodes: list[int]) -> list[str]:
+    names, used = [], set()
+    for n, node in zip(raw, nodes):
+        base = sanitize_name(n) if n else f"node{node}"
+        name, k = base, 1
+        while name in used:
+            name, k = f"{base}_{k}", k + 1
+        used.add(name)
+        names.append(name)
+    return names
+
+
+def read(path, *, rebind: bool = True) -> tuple[Avatar, list[Clip]]:
+    """Read a rigged character and its animations.
+
+    rebind: re-bind the mesh in the skeleton's rest pose when the file's bind pose
+        differs or node transforms had to be folded in (the skinned result is the
+        same; the stored vertices then show the rest pose in the scene's frame).
+    Raises GltfError (a ValueError) naming the file and the problem; OSError when the
+    file cannot be read.
+    """
+    path = Path(path)
+    data = path.read_bytes()
+    d = _parse(data, path.name, path.parent)
+    return _read_doc(d, rebind)
+
+
+def read_bytes(data: bytes, name: str = "<bytes>", *, rebind: bool = True):
+    """:func:`read` for GLB (or self-contained glTF) bytes."""
+    return _read_doc(_parse(data, name, None), rebind)
+
+
+def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
+    doc = d.doc
+    skinned = [i for i, n in enumerate(doc.nodes) if n.mesh is not None and n.skin is not None]
+    if not skinned:
+        raise d.fail("no skinned mesh (a node with both 'mesh' and 'skin')")
+    mesh_node = doc.nodes[skinned[0]]
+    if len(skinned) > 1:
+        warnings.warn(f"{d.name}: {len(skinned)} skinned mesh nodes; reading only node "
+                      f"{skinned[0]}", GltfWarning, stacklevel=3)
+    try:
+        skin = doc.skins[mesh_node.skin]
+        gmesh = doc.meshes[mesh_node.mesh]
+    except (IndexError, TypeError):
+        raise d.fail(f"node {skinned[0]} refers to a missing mesh or skin") from None
+    ours = isinstance(doc.extras, dict) and EXTRAS_KEY in doc.extras
+    note: dict = {}
+
+    # -- skeleton: skin joints in topological order -----------------------------
+    node_parent = _node_parents(d)
+    depth = _depths(node_parent)
+    skin_joints = list(skin.joints or [])
+    if not skin_joints or len(set(skin_joints)) != len(skin_joints) or \
+            min(skin_joints) < 0 or max(skin_joints) >= len(doc.nodes):
+        raise d.fail(f"skin {mesh_node.skin} has an invalid joint list {skin_joints[:8]}...")
+    order = sorted(range(len(skin_joints)), key=lambda k: (depth[skin_joints[k]], k))
+    joint_nodes = [skin_joints[k] for k in order]
+    remap = np.empty(len(skin_joints), np.int64)
+    remap[order] = np.arange(len(order))
+    pos_of_node = {n: i for i, n in enumerate(joint_nodes)}
+
+    parents, direct = [], True
+    for n in joint_nodes:
+        p = node_parent[n]
+        while p >= 0 and p not in pos_of_node:
+            p = node_parent[p]
+            direct = False
+        if p < 0 and node_parent[n] >= 0:
+            direct = False          # ancestors above the skeleton root(s)
+        parents.append(pos_of_node.get(p, -1) if p >= 0 else -1)
+    names = _unique_names([doc.nodes[n].name for n in joint_nodes], joint_nodes)
+    nodes_local = np.stack([_local_matrix(n) for n in doc.nodes])
+    world = _world_matrices(d, node_parent, nodes_local)
+    joint_world = world[joint_nodes]
+    scales = np.linalg.norm(nodes_local[joint_nodes][:, :3, :3], axis=1)
+    has_matrix = any(doc.nodes[n].matrix is not None for n in joint_nodes)
+    plain = direct and not has_matrix and np.all(np.abs(scales - 1) < 1e-6)
+
+    if plain:
+        trans = np.array([doc.nodes[n].translation or (0, 0, 0) for n in joint_nodes], np.float64)
+        rots = np.array([doc.nodes[n].rotation or (0, 0, 0, 1) for n in joint_nodes], np.float64)
+        skeleton = Skeleton(names, parents, trans, quat.normalize(rots))
+    else:
+        skeleton = _skeleton_from_world(d, names, parents, joint_world)
+        note["node_transforms_baked"] = True
+
+    # -- mesh -------------------------------------------------------------------
+    mesh_parts = _read_primitives(d, gmesh)
+    verts, normals, faces, colors, uv, jts, wts = mesh_parts
+    jts = remap[jts]
+    ibm_raw = (d.accessor(skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1)
+               if skin.inverseBindMatrices is not None
+               else np.tile(np.eye(4), (len(skin_joints), 1, 1)))
+    if len(ibm_raw) < len(skin_joints):
+        raise d.fail(f"skin has {len(skin_joints)} joints but {len(ibm_raw)} inverse bind matrices")
+    ibm = ibm_raw[: len(skin_joints)][order]
+
+    sums = wts.sum(axis=1)
+    off = np.abs(sums - 1.0) > WEIGHT_SUM_TOLERANCE
+    if np.any(off) or wts.shape[1] != INFLUENCES:
+        jts, wts = _top_influences(jts, wts)
+        if np.any(off):
+            note["renormalized_weights"] = int(off.sum())
+            warnings.warn(f"{d.name}: renormalised the weights of {int(off.sum())} vertices "
+                          f"that did not sum to 1", GltfWarning, stacklevel=3)
+    else:
+        jts, wts = jts.astype(np.uint16), wts.astype(np.float32)
+
+    skin_world = joint_world @ ibm
+    bind_error = float(np.abs(skeleton.rest_global @ ibm - skin_world).max()) if not plain else 0.0
+    rest_ok = float(np.abs(skeleton.rest_global @ ibm - np.eye(4)).max()) < 1e-5
+    if rebind and (not plain or not rest_ok):
+        verts, normals = _skin_rest(verts, normals, jts, wts, skin_world)
+        ibm = np.linalg.inv(skeleton.rest_global)
+        note["rebound"] = True
+    elif not plain and bind_error > 1e-4:
+        raise d.fail("node transforms must be baked to represent this skeleton; "
+                     "read it with rebind=True")
+
+    texture, base_color = _read_material(d, gmesh)
+    if texture is not None and uv is None:
+        texture = None
+    mesh = SkinnedMesh(verts.astype(np.float32), faces, jts, wts, ibm, normals=normals,
+                       colors=colors, uv=uv, texture=texture, base_color=base_color)
+    if ours:
+        meta = doc.extras[EXTRAS_KEY].get("meta", {}) or {}
+    else:
+        meta = {"source": d.name, "import": note}
+    avatar = Avatar(mesh, skeleton, meta)
+    clips = [_read_animation(d, k, anim, joint_nodes, node_parent, nodes_local, skeleton, plain)
+             for k, anim in enumerate(doc.animations)]
+    return avatar, [c for c in clips if c is not None]
+
+
+def _skeleton_from_world(d: _Doc, names, parents, world: np.ndarray) -> Skeleton:
+    pos, rot, spread = _rigid(world, "skeleton", d)
+    if spread > 1e-3:
+        warnings.warn(f"{d.name}: non-uniform joint scale (up to {spread:.1%}) cannot be "
+                      f"represented; the rest pose keeps positions and rotations only",
+                      GltfWarning, stacklevel=4)
+    trans, rots = _local_from_world(np.asarray(parents), pos, rot)
+    return Skeleton(names, parents, trans, rots)
+
+
+def _local_from_world(parents: np.ndarray, pos: np.ndarray, rot: np.ndarray):
+    """Local offsets (..., J, 3) and rotations (..., J, 4) from world positions and
+    rotations of joints with the given parents (roots keep their world values)."""
+    trans, rots = pos.copy(), rot.copy()
+    child = np.flatnonzero(parents >= 0)
+    if len(child):
+        p = parents[child]
+        inv = quat.conjugate(rot[..., p, :])
+        trans[..., child, :] = quat.rotate(inv, pos[..., child, :] - pos[..., p, :])
+        rots[..., child, :] = quat.multiply(inv, rot[..., child, :])
+    return trans, quat.normalize(rots)
+
+
+def _skin_rest(verts, normals, jts, wts, skin_world):
+    """Linear-blend skinning of the bind-space vertices with matrices (J, 4, 4)."""
+    blend = np.einsum("vk,vkij->vij", wts.astype(np.float64), skin_world[jts.astype(np.int64)])
+    v = np.einsum("vij,vj->vi", blend[:, :3, :3], verts.astype(np.float64)) + blend[:, :3, 3]
+    n = None
+    if normals is not None:
+        n = np.einsum("vij,vj->vi", np.linalg.inv(blend[:, :3, :3]).transpose(0, 2, 1), normals)
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.where(length > 1e-12, n / np.maximum(length, 1e-12), (0.0, 1.0, 0.0))
+    return v, n
+
+
+def _top_influences(jts: np.ndarray, wts: np.ndarray):
+    """Keep the 4 largest influences per vertex (of any number of sets), renormalised."""
+    if wts.shape[1] > INFLUENCES:
+        top = np.argsort(-wts, axis=1, kind="stable")[:, :INFLUENCES]
+        jts = np.take_along_axis(jts, top, 1)
+        wts = np.take_along_axis(wts, top, 1)
+    elif wts.shape[1] < INFLUENCES:
+        pad = INFLUENCES - wts.shape[1]
+        jts = np.pad(jts, ((0, 0), (0, pad)))
+        wts = np.pad(wts, ((0, 0), (0, pad)))
+    return normalize_weights(jts, wts)
+
+
+def _read_primitives(d: _Doc, gmesh: gl.Mesh):
+    parts = []
+    for p_i, prim in enumerate(gmesh.primitives):
+        mode = 4 if prim.mode is None else prim.mode
+        if mode != 4:
+            raise d.fail(f"mesh primitive {p_i} has mode {mode}; only triangles (4) are supported")
+        a = prim.attributes
+        if a.POSITION is None or a.JOINTS_0 is None or a.WEIGHTS_0 is None:
+            raise d.fail(f"mesh primitive {p_i} lacks POSITION, JOINTS_0 or WEIGHTS_0")
+        v = d.accessor(a.POSITION).astype(np.float64)
+        n = d.accessor(a.NORMAL).astype(np.float64) if a.NORMAL is not None else None
+        sets_j = [d.accessor(a.JOINTS_0)]
+        sets_w = [d.accessor(a.WEIGHTS_0)]
+        extra = getattr(a, "JOINTS_1", None), getattr(a, "WEIGHTS_1", None)
+        if extra[0] is not None and extra[1] is not None:
+            sets_j.append(d.accessor(extra[0]))
+            sets_w.append(d.accessor(extra[1]))
+        jt = np.concatenate(sets_j, 1).astype(np.int64)
+        wt = np.concatenate(sets_w, 1).astype(np.float64)
+        if len(jt) != len(v) or len(wt) != len(v):
+            raise d.fail(f"mesh primitive {p_i}: {len(v)} positions but {len(jt)} joints and "
+                         f"{len(wt)} weights")
+        f = (d.accessor(prim.indices)[:, 0].astype(np.int64) if prim.indices is not None
+             else np.arange(len(v)))
+        if len(f) % 3:
+            raise d.fail(f"mesh primitive {p_i}: {len(f)} indices is not a multiple of 3")
+        c = None
+        if a.COLOR_0 is not None:
+            c = d.accessor(a.COLOR_0).astype(np.float64)
+            if c.shape[1] == 3:
+                c = np.concatenate([c, np.ones((len(c), 1))], 1)
+            c[:, :3] = _linear_to_srgb(c[:, :3])
+            c = np.round(np.clip(c, 0, 1) * 255).astype(np.uint8)
+        uv = d.accessor(a.TEXCOORD_0).astype(np.float32) if a.TEXCOORD_0 is not None else None
+        parts.append((v, n, f.reshape(-1, 3), c, uv, jt, wt))
+    if not parts:
+        raise d.fail("the skinned mesh has no primitives")
+    offsets = np.cumsum([0] + [len(p[0]) for p in parts])[:-1]
+
+    def cat(k, fill):
+        items = [p[k] for p in parts]
+        if all(x is None for x in items):
+            return None
+        return np.concatenate([fill(p) if x is None else x for p, x in zip(parts, items)])
+
+    verts = np.concatenate([p[0] for p in parts])
+    faces = np.concatenate([p[2] + o for p, o in zip(parts, offsets)])
+    normals = cat(1, lambda p: _normals_of(p[0], p[2]))
+    colors = cat(3, lambda p: np.full((len(p[0]), 4), 255, np.uint8))
+    uv = cat(4, lambda p: np.zeros((len(p[0]), 2), np.float32))
+    width = max(p[5].shape[1] for p in parts)
+    jts = np.concatenate([np.pad(p[5], ((0, 0), (0, width - p[5].shape[1]))) for p in parts])
+    wts = np.concatenate([np.pad(p[6], ((0, 0), (0, width - p[6].shape[1]))) for p in parts])
+    return verts, normals, faces, colors, uv, jts, wts
+
+
+def _normals_of(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    tri = v[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    acc = np.zeros_like(v)
+    for k in range(3):
+        np.add.at(acc, f[:, k], fn)
+    length = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.where(length > 1e-20, acc / np.maximum(length, 1e-20), (0.0, 1.0, 0.0))
+
+
+def _read_material(d: _Doc, gmesh: gl.Mesh):
+    """(texture (H, W, C) uint8 or None, base colour factor) of the first primitive."""
+    mat_index = gmesh.primitives[0].material
+    if mat_index is None:
+        return None, (1.0, 1.0, 1.0, 1.0)
+    try:
+        mat = d.doc.materials[mat_index]
+    except IndexError:
+        raise d.fail(f"material {mat_index} does not exist") from None
+    pbr = mat.pbrMetallicRoughness
+    if pbr is None:
+        return None, (1.0, 1.0, 1.0, 1.0)
+    factor = tuple(float(x) for x in (pbr.baseColorFactor or (1.0, 1.0, 1.0, 1.0)))
+    if pbr.baseColorTexture is None:
+        return None, factor
+    try:
+        source = d.doc.textures[pbr.baseColorTexture.index].source
+        image = d.doc.images[source]
+    except (IndexError, TypeError):
+        raise d.fail("base-colour texture refers to a missing texture or image") from None
+    if image.bufferView is not None:
+        data, start, _ = d.view_bytes(image.bufferView)
+        raw = data[start: start + d.doc.bufferViews[image.bufferView].byteLength]
+    elif image.uri and image.uri.startswith("data:"):
+        raw = base64.b64decode(image.uri.split(",", 1)[1])
+    else:
+        warnings.warn(f"{d.name}: external texture {image.uri!r} not loaded", GltfWarning,
+                      stacklevel=4)
+        return None, factor
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        img = Image.open(BytesIO(raw))
+        img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
+    except (UnidentifiedImageError, OSError) as exc:
+        raise d.fail(f"base-colour image {source} cannot be decoded ({exc})") from None
+    return np.asarray(img, np.uint8), factor
+
+
+# --------------------------------------------------------------------------- animation
+
+
+def _sample_channel(times_in: np.ndarray, values: np.ndarray, interp: str, t: np.ndarray,
+                    rotation: bool) -> np.ndarray:
+    """Evaluate one sampler (keys ``times_in`` (K,), outputs) at times ``t`` (T,)."""
+    k = len(times_in)
+    if interp == "CUBICSPLINE":
+        values = values.reshape(k, 3, -1)
+        v_in, v, v_out = values[:, 0], values[:, 1], values[:, 2]
+    else:
+        v = values
+    if k == 1:
+        out = np.repeat(v[:1], len(t), axis=0)
+        return quat.normalize(out) if rotation else out
+    i = np.clip(np.searchsorted(times_in, t, side="right") - 1, 0, k - 2)
+    dt = times_in[i + 1] - times_in[i]
+    a = np.clip((t - times_in[i]) / np.where(dt > 0, dt, 1.0), 0.0, 1.0)
+    if interp == "STEP":
+        out = np.where((a >= 1.0)[:, None], v[i + 1], v[i])
+    elif interp == "CUBICSPLINE":
+        a2, a3 = a * a, a * a * a
+        h = [2 * a3 - 3 * a2 + 1, a3 - 2 * a2 + a, -2 * a3 + 3 * a2, a3 - a2]
+        out = (h[0][:, None] * v[i] + (h[1] * dt)[:, None] * v_out[i]
+               + h[2][:, None] * v[i + 1] + (h[3] * dt)[:, None] * v_in[i + 1])
+    elif rotation:
+        return quat.slerp(quat.normalize(v[i]), quat.normalize(v[i + 1]), a)
+    else:
+        out = v[i] * (1 - a)[:, None] + v[i + 1] * a[:, None]
+    return quat.normalize(out) if rotation else out
+
+
+_COMMON_RATES = (24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 100.0, 120.0)
+_MIN_IMPORT_FPS, _MAX_IMPORT_FPS = 24.0, 120.0
+
+
+def _frame_times(d: _Doc, inputs: list[np.ndarray], fps_hint: float | None):
+    start = min(float(x[0]) for x in inputs)
+    end = max(float(x[-1]) for x in inputs)
+    if fps_hint:
+        fps = float(fps_hint)
+    else:
+        keys = np.unique(np.concatenate(inputs))
+        steps = np.diff(keys)
+        if len(steps) == 0:
+            fps = 30.0
+        elif steps.max() - steps.min() <= 1e-3 * steps.mean() + 1e-5:
+            fps = 1.0 / steps.mean()
+        else:
+            fps = 1.0 / max(steps.min(), 1e-6)
+        # Key rates exported through float32 land near a common rate: snap to it.
+        nice = min(_COMMON_RATES, key=lambda r: abs(fps - r))
+        if abs(fps - nice) <= 2e-3 * nice:
+            fps = nice
+        # Sparse keys (RiggedFigure has two, 1.25 s apart) are resampled, losslessly for
+        # linear keys, to a rate the runtime can blend with other clips.
+        fps = min(max(fps, _MIN_IMPORT_FPS), _MAX_IMPORT_FPS)
+    count = int(round((end - start) * fps)) + 1
+    return start, fps, start + np.arange(count) / fps
+
+
+def _read_animation(d: _Doc, k: int, anim: gl.Animation, joint_nodes, node_parent,
+                    nodes_local, skeleton: Skeleton, plain: bool) -> Clip | None:
+    name = anim.name or f"animation{k}"
+    slot = {n: i for i, n in enumerate(joint_nodes)}
+    channels, inputs = [], []
+    for c in anim.channels:
+        node = c.target.node
+        if node is None or c.target.path not in ("rotation", "translation", "scale"):
+            continue
+        try:
+            s = anim.samplers[c.sampler]
+        except (IndexError, TypeError):
+            raise d.fail(f"animation {name!r}: channel refers to missing sampler {c.sampler}") \
+                from None
+        t_in = d.accessor(s.input)[:, 0].astype(np.float64)
+        if len(t_in) == 0 or np.any(np.diff(t_in) < 0):
+            raise d.fail(f"animation {name!r}: sampler {c.sampler} has empty or decreasing times")
+        out = d.accessor(s.output).astype(np.float64)
+        interp = s.interpolation or "LINEAR"
+        if interp not in ("LINEAR", "STEP", "CUBICSPLINE"):
+            raise d.fail(f"animation {name!r}: unknown interpolation {interp!r}")
+        channels.append((node, c.target.path, t_in, out, interp))
+        inputs.append(t_in)
+    if not channels:
+        return None
+    extras = anim.extras.get(EXTRAS_KEY, {}) if isinstance(anim.extras, dict) else {}
+    start, fps, times = _frame_times(d, inputs, extras.get("fps"))
+    n_t, n_j = len(times), skeleton.joint_count
+
+    def evaluate(t_in, out, interp, rotation):
+        if interp != "CUBICSPLINE" and len(t_in) == n_t and np.allclose(t_in, times, atol=1e-6):
+            return quat.normalize(out) if rotation else out
+        return _sample_channel(t_in, out, interp, times, rotation)
+
+    if plain:
+        rot = np.broadcast_to(skeleton.rest_rotation, (n_t, n_j, 4)).copy()
+        root = np.broadcast_to(skeleton.rest_translation[0], (n_t, 3)).copy()
+        for node, path, t_in, out, interp in channels:
+            j = slot.get(node)
+            if j is None:
+                continue
+            if path == "rotation":
+                rot[:, j] = evaluate(t_in, out, interp, True)
+            elif path == "translation" and j == 0:
+                root = evaluate(t_in, out, interp, False)
+    else:
+        local = np.broadcast_to(nodes_local, (n_t,) + nodes_local.shape).copy()
+        trs = {}
+        for node, path, t_in, out, interp in channels:
+            trs.setdefault(node, {})[path] = evaluate(t_in, out, interp, path == "rotation")
+        for node, paths in trs.items():
+            base_t, base_r, base_s = quat.decompose_trs(nodes_local[node])
+            local[:, node] = quat.compose_trs(
+                paths.get("translation", np.broadcast_to(base_t, (n_t, 3))),
+                paths.get("rotation", np.broadcast_to(base_r, (n_t, 4))),
+                paths.get("scale", np.broadcast_to(base_s, (n_t, 3))))
+        world = _world_matrices(d, node_parent, local)[:, joint_nodes]
+        pos, r, _ = _rigid(world, f"animation {name!r}", d)
+        trans, rot = _local_from_world(skeleton.parents, pos, r)
+        root = trans[:, 0]
+        drift = np.linalg.norm(trans[:, 1:] - skeleton.rest_translation[1:], axis=-1)
+        if drift.size and drift.max() > 1e-3:
+            j = int(np.argmax(drift.max(axis=0))) + 1
+            warnings.warn(f"{d.name}: animation {name!r} moves joint {skeleton.names[j]!r} "
+                          f"{drift.max() * 1000:.1f} mm off its rest offset; clips keep only "
+                          f"the root's translation", GltfWarning, stacklevel=4)
+    contacts = extras.get("contacts")
+    if contacts is not None:
+        contacts = np.asarray(contacts, bool)
+        if contacts.shape != (n_t, 2):
+            contacts = None
+    return Clip(skeleton, fps, rot, root, name=name, contacts=contacts)
