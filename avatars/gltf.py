@@ -538,7 +538,7 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
     if plain:
         trans = np.array([doc.nodes[n].translation or (0, 0, 0) for n in joint_nodes], np.float64)
         rots = np.array([doc.nodes[n].rotation or (0, 0, 0, 1) for n in joint_nodes], np.float64)
-        skeleton = Skeleton(names, parents, trans, quat.normalize(rots))
+        skeleton = Skeleton(names, parents, trans, rots)
     else:
         skeleton = _skeleton_from_world(d, names, parents, joint_world)
         note["node_transforms_baked"] = True

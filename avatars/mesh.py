@@ -117,7 +117,10 @@ class SkinnedMesh:
             if np.any(length < 1e-8):
                 k = int(np.argmax(length < 1e-8))
                 raise E(f"normals: vertex {k} has a zero normal")
-            normals = frozen((normals / length[:, None]).astype(np.float32))
+            # Rescale only what is off unit length, so float32 normals read back unchanged.
+            off = np.abs(length - 1.0) > 1e-6
+            normals[off] /= length[off, None]
+            normals = frozen(normals.astype(np.float32))
         colors = self.colors
         if colors is not None:
             colors = np.asarray(colors)

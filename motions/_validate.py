@@ -51,4 +51,6 @@ def unit_quaternions(error: type[ValueError], field: str, q: np.ndarray,
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         raise error(f"{field}: quaternion at index {idx} has norm {float(n[idx]):.6g}, "
                     f"expected 1 (x, y, z, w order)")
-    return q / n[..., None]
+    # Rescale only what is off unit length, so stored unit quaternions read back unchanged.
+    scale = np.where(np.abs(n - 1.0) > 1e-12, n, 1.0)
+    return q / scale[..., None]
