@@ -1,0 +1,202 @@
+"""The ``avatar`` command: parses arguments, calls package functions, prints results.
+
+No logic lives here. Bad input (a ValueError or OSError from the packages) becomes one
+line on stderr and exit code 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _print_json(obj) -> None:
+    print(json.dumps(obj, indent=2, default=str))
+
+
+def _library(args, create: bool = False):
+    from avatars.library import Library, default_root
+
+    return Library.open(Path(args.library) if args.library else default_root(), create=create)
+
+
+# ------------------------------------------------------------------ commands
+
+
+def cmd_inspect(args) -> int:
+    from avatars.inspect import describe
+
+    info = describe(args.file)
+    notes = info.pop("warnings", [])
+    if args.json:
+        _print_json(info)
+    else:
+        print(f"{args.file}: {info['vertices']} vertices, {info['faces']} faces, "
+              f"{len(info['joints'])} joints, up to {info['max_influences']} influences per vertex")
+        print("joints: " + ", ".join(info["joints"]))
+        for a in info["animations"]:
+            print(f"animation {a['name']!r}: {a['duration']:.3f} s")
+    for n in notes:
+        print(f"note: {n}", file=sys.stderr)
+    return 0
+
+
+def cmd_validate(args) -> int:
+    from avatars import validation
+
+    reports = validation.validate(*args.files)
+    if args.json:
+        _print_json([r.__dict__ for r in reports])
+    else:
+        for r in reports:
+            print(r.summary())
+    return 0 if all(r.errors == 0 for r in reports) else 1
+
+
+def _capture_row(c) -> dict:
+    m = c.measurements or {}
+    return {"id": c.id, "captured_at": c.captured_at.isoformat(), "error": c.error,
+            "height_m": m.get("height_m"), "vertices": m.get("vertex_count")}
+
+
+def cmd_library_list(args) -> int:
+    lib = _library(args)
+    rows = []
+    for s in lib.subjects():
+        caps = lib.captures(s.id)
+        rows.append({"id": s.id, "display_name": s.display_name, "captures": len(caps),
+                     "damaged": sum(c.error is not None for c in caps),
+                     "latest": caps[-1].id if caps else None, "error": s.error})
+    if args.json:
+        _print_json({"library": str(lib.root), "subjects": rows})
+        return 0
+    print(f"library {lib.root}: {len(rows)} subjects")
+    for r in rows:
+        extra = f", {r['damaged']} damaged" if r["damaged"] else ""
+        err = f"  [{r['error']}]" if r["error"] else ""
+        print(f"  {r['id']:<24} {r['captures']:>3} captures{extra}, latest {r['latest']}{err}")
+    return 0
+
+
+def cmd_library_show(args) -> int:
+    lib = _library(args)
+    s = lib.subject(args.subject)
+    caps = [_capture_row(c) for c in lib.captures(args.subject)]
+    if args.json:
+        _print_json({"id": s.id, "display_name": s.display_name, "created": s.created,
+                     "notes": s.notes, "error": s.error, "captures": caps})
+        return 0
+    print(f"{s.id} ({s.display_name}), created {s.created}")
+    for c in caps:
+        if c["error"]:
+            print(f"  {c['id']}  DAMAGED: {c['error']}")
+        else:
+            print(f"  {c['id']}  height {c['height_m']:.3f} m, {c['vertices']} vertices")
+    return 0
+
+
+def cmd_library_timeline(args) -> int:
+    lib = _library(args)
+    rows = lib.timeline(args.subject)
+    if args.json:
+        _print_json(rows)
+        return 0
+    cols = ["height_m", "arm_span_m", "surface_area_m2", "volume_m3"]
+    print(f"{'capture':<24}" + "".join(f"{c:>18}" for c in cols))
+    for r in rows:
+        if r.get("error"):
+            print(f"{r['capture']:<24}  DAMAGED: {r['error']}")
+            continue
+        cells = "".join(f"{r[c]:>18.4f}" if isinstance(r.get(c), float) else f"{'-':>18}"
+                        for c in cols)
+        print(f"{r['capture']:<24}{cells}")
+    return 0
+
+
+def cmd_library_add(args) -> int:
+    from avatars.importing import import_gltf
+
+    lib = _library(args, create=True)
+    capture, notes = import_gltf(lib, args.file, args.subject, args.date,
+                                 display_name=args.name)
+    for n in notes:
+        print(f"note: {n}", file=sys.stderr)
+    print(f"added {args.file} as {capture.subject_id}/{capture.id} in {lib.root}")
+    return 0
+
+
+def cmd_library_export(args) -> int:
+    from avatars import gltf
+
+    lib = _library(args)
+    capture = lib.capture(args.subject, args.capture) if args.capture else lib.latest(args.subject)
+    out = gltf.write(args.out, lib.load(capture))
+    print(f"wrote {out} from {capture.subject_id}/{capture.id}")
+    return 0
+
+
+# ------------------------------------------------------------------ parser
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="avatar", description="rapid-avatar: scanned people, "
+                                "rigged in minutes, animated by the thousand")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("inspect", help="counts, joints and animations of a glTF/GLB file")
+    s.add_argument("file")
+    s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.set_defaults(func=cmd_inspect)
+
+    s = sub.add_parser("validate", help="run the Khronos glTF validator")
+    s.add_argument("files", nargs="+")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_validate)
+
+    lib = sub.add_parser("library", help="the dated avatar library")
+    lsub = lib.add_subparsers(dest="library_command", required=True)
+
+    def with_lib(parser):
+        parser.add_argument("--library", help="library folder (default $AVATAR_LIBRARY "
+                            "or ./avatar-library)")
+        parser.add_argument("--json", action="store_true")
+        return parser
+
+    with_lib(lsub.add_parser("list", help="subjects and their captures")).set_defaults(
+        func=cmd_library_list)
+    s = with_lib(lsub.add_parser("show", help="one subject's captures"))
+    s.add_argument("subject")
+    s.set_defaults(func=cmd_library_show)
+    s = with_lib(lsub.add_parser("timeline", help="measurements per capture date"))
+    s.add_argument("subject")
+    s.set_defaults(func=cmd_library_timeline)
+    s = with_lib(lsub.add_parser("add", help="add a rigged glTF/GLB as a capture"))
+    s.add_argument("file")
+    s.add_argument("--subject", required=True)
+    s.add_argument("--name", help="display name for a new subject")
+    s.add_argument("--date", help="capture time, ISO 8601 (default now)")
+    s.set_defaults(func=cmd_library_add)
+    s = with_lib(lsub.add_parser("export", help="write a capture's avatar to a glTF/GLB file"))
+    s.add_argument("subject")
+    s.add_argument("out")
+    s.add_argument("--capture", help="capture id (default the latest)")
+    s.set_defaults(func=cmd_library_export)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, OSError) as exc:
+        print(f"avatar: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("avatar: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""The ``avatar`` command: exact JSON of inspect, library commands, clean errors."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from avatar_cli.main import main
+from avatars import gltf
+from avatars.library import Library
+from avatars.synthetic import bend_clip_rotations, tube_avatar
+from motions import Clip
+
+
+def run(*args, env=None, cwd=None):
+    """The command in a fresh process, as a user runs it."""
+    return subprocess.run([sys.executable, "-m", "avatar_cli", *map(str, args)],
+                          capture_output=True, text=True, env=env, cwd=cwd, timeout=120)
+
+
+@pytest.fixture()
+def glb(tmp_path):
+    a = tube_avatar(joints=3)
+    clip = Clip(a.skeleton, 30.0, bend_clip_rotations(a.skeleton, 31), [[0, 0, 0]] * 31,
+                name="bend")
+    return gltf.write(tmp_path / "tube.glb", a, [clip])
+
+
+def test_inspect_json_is_exactly_the_documented_object(glb, capsys):
+    assert main(["inspect", str(glb), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info == {"vertices": 386, "faces": 768, "joints": ["joint0", "joint1", "joint2"],
+                    "animations": [{"name": "bend", "duration": 1.0}], "max_influences": 2}
+
+
+def test_inspect_khronos_sample(shared_data, capsys):
+    assert main(["inspect", str(shared_data / "gltf" / "CesiumMan.glb"), "--json"]) == 0
+    captured = capsys.readouterr()
+    info = json.loads(captured.out)
+    assert set(info) == {"vertices", "faces", "joints", "animations", "max_influences"}
+    assert info["vertices"] == 3273 and len(info["joints"]) == 19
+    assert info["max_influences"] == 4
+    assert info["animations"][0]["duration"] == pytest.approx(2.0, abs=0.05)
+    assert "210 vertices" in captured.err
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["inspect", "{tmp}/missing.glb"], "No such file"),
+    (["inspect", "{tmp}/junk.glb"], "junk.glb: not a glTF file"),
+    (["library", "list", "--library", "{tmp}/nowhere"], "does not exist"),
+    (["library", "show", "../etc", "--library", "{tmp}/lib"], "../etc"),
+    (["library", "add", "{tmp}/ok.glb", "--subject", "A/B", "--library", "{tmp}/lib"], "A/B"),
+])
+def test_bad_input_is_one_line_and_exit_2(tmp_path, glb, args, needle):
+    (tmp_path / "junk.glb").write_bytes(b"\x00garbage")
+    (tmp_path / "ok.glb").write_bytes(glb.read_bytes())
+    Library.open(tmp_path / "lib", create=True)
+    proc = run(*[a.format(tmp=tmp_path) for a in args])
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in proc.stderr
+    assert lines[0].startswith("avatar: error:") and needle in lines[0]
+
+
+def test_library_commands_and_root_precedence(tmp_path, glb, monkeypatch, capsys):
+    env_lib, flag_lib = tmp_path / "env-lib", tmp_path / "flag-lib"
+    monkeypatch.setenv("AVATAR_LIBRARY", str(env_lib))
+    assert main(["library", "add", str(glb), "--subject", "bob", "--date",
+                 "2026-12-01T10:00:00Z"]) == 0
+    assert main(["library", "add", str(glb), "--subject", "bob", "--date",
+                 "2026-12-02T10:00:00Z"]) == 0
+    assert main(["library", "add", str(glb), "--subject", "carol", "--library", str(flag_lib)]) == 0
+    capsys.readouterr()
+    assert main(["library", "list", "--json"]) == 0
+    listing = json.loads(capsys.readouterr().out)
+    assert [s["id"] for s in listing["subjects"]] == ["bob"]
+    assert listing["subjects"][0]["captures"] == 2
+    assert main(["library", "list", "--json", "--library", str(flag_lib)]) == 0
+    assert [s["id"] for s in json.loads(capsys.readouterr().out)["subjects"]] == ["carol"]
+    assert main(["library", "show", "bob", "--json"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert [c["id"] for c in shown["captures"]] == ["2026-12-01T100000Z", "2026-12-02T100000Z"]
+    assert main(["library", "timeline", "bob", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert len(rows) == 2 and rows[0]["height_m"] == pytest.approx(1.8, abs=1e-6)
+    assert main(["library", "timeline", "bob"]) == 0
+    assert "1.8000" in capsys.readouterr().out
+    out = tmp_path / "back.glb"
+    assert main(["library", "export", "bob", str(out)]) == 0
+    assert gltf.read(out)[0].mesh.vertex_count == 386
+    # default root when neither is given: ./avatar-library
+    monkeypatch.delenv("AVATAR_LIBRARY")
+    monkeypatch.chdir(tmp_path)
+    assert main(["library", "add", str(glb), "--subject", "dave"]) == 0
+    assert (tmp_path / "avatar-library" / "subjects" / "dave").is_dir()
+
+
+def test_validate_command(glb, tmp_path, capsys):
+    from avatars import validation
+
+    if not validation.available():
+        pytest.fail("the Khronos validator is not installed (make test installs it)")
+    assert main(["validate", str(glb)]) == 0
+    assert "0 errors, 0 warnings" in capsys.readouterr().out
