@@ -6,7 +6,9 @@ Depends on nothing above it (see DESIGN.md): ``avatars``, ``capture`` and
 
 from . import quat
 from .clip import Clip, ClipError
+from .humanoid import CANONICAL_BONES, canonical_skeleton
 from .kinematics import forward_kinematics
 from .skeleton import Skeleton, SkeletonError
 
-__all__ = ["Clip", "ClipError", "Skeleton", "SkeletonError", "forward_kinematics", "quat"]
+__all__ = ["CANONICAL_BONES", "Clip", "ClipError", "Skeleton", "SkeletonError",
+           "canonical_skeleton", "forward_kinematics", "quat"]
