@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import warnings
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 from . import gltf
@@ -25,7 +25,7 @@ def import_gltf(library: Library, path, subject_id: str, captured_at=None, *,
         library.subject(subject_id)
     except UnknownSubject:
         library.add_subject(subject_id, display_name=display_name or path.stem)
-    when = captured_at if captured_at is not None else datetime.now(timezone.utc)
+    when = captured_at if captured_at is not None else datetime.now(UTC)
     capture = library.add_capture(subject_id, avatar, when,
                                   meta={"source_file": path.name, "sensor": "import"})
     return capture, [str(w.message) for w in caught if issubclass(w.category, gltf.GltfWarning)]

@@ -130,9 +130,11 @@ class Skeleton:
         otherwise a sentence naming the first differing joint."""
         for i in range(max(len(self), len(other))):
             if i >= len(self):
-                return f"joint {i} {other.names[i]!r} is extra (this skeleton has {len(self)} joints)"
+                return (f"joint {i} {other.names[i]!r} exists only in the other skeleton "
+                        f"(this one has {len(self)} joints)")
             if i >= len(other):
-                return f"joint {i} {self.names[i]!r} is missing (the other skeleton has {len(other)} joints)"
+                return (f"joint {i} {self.names[i]!r} exists only in this skeleton "
+                        f"(the other has {len(other)} joints)")
             if self.names[i] != other.names[i]:
                 return f"joint {i} is {self.names[i]!r} here but {other.names[i]!r} in the other skeleton"
             if self.parents[i] != other.parents[i]:

@@ -66,7 +66,9 @@ def test_topology_difference_names_first_differing_joint():
     assert "joint 2 is 'j2' here but 'x'" in a.topology_difference(b)
     c = Skeleton(["j0", "j1", "j2"], [-1, 0, 0], np.zeros((3, 3)), np.tile(quat.IDENTITY, (3, 1)))
     assert "'j2' has parent 'j1' here but 'j0'" in a.topology_difference(c)
-    assert "missing" in a.topology_difference(chain(2))
+    assert "joint 2 'j2' exists only in this skeleton (the other has 2 joints)" == \
+        a.topology_difference(chain(2))
+    assert "joint 2 'j2' exists only in the other skeleton" in chain(2).topology_difference(a)
 
 
 def test_json_round_trip():

@@ -1,0 +1,901 @@
+"""The dated on-disk avatar library: subjects, their captures, and timelines.
+
+Layout (DESIGN.md, "The on-disk library")::
+
+    <library>/
+      library.json                   {"format": 1}
+      subjects/<subject-id>/
+        subject.json                 id, display_name, created (ISO UTC), notes
+        captures/<UTC timestamp, e.g. 2026-12-13T101500Z>/
+          avatar.glb                 the rigged avatar (glTF 2.0 binary)
+          capture.json               provenance, files (size, sha256), skeleton, measurements
+          preview.png                optional
+          scans/                     optional
+      .lock                          writers' lock file (filelock)
+      .tmp/                          writers' staging folders; readers never look inside
+
+Writing is atomic: a capture (or a new subject) is staged complete in
+``.tmp/<uuid>/``, every file and the folder fsynced, then renamed into place in one
+step and the parent folder fsynced. A crash at any moment leaves either the old state
+or the new one; earlier captures are never opened for writing. Writers (threads or
+processes) are serialised by ``filelock.FileLock`` on ``.lock``; a writer holding the
+lock removes whatever a crashed writer left in ``.tmp``.
+
+Reading is tolerant: a damaged ``subject.json`` or ``capture.json`` yields an entry with
+``error`` set instead of an exception, so listing always works; :meth:`Library.load`
+checks ``avatar.glb`` against the size and sha256 recorded in ``capture.json`` before
+parsing it and raises :class:`DamagedCapture` naming the file and the problem.
+
+Names a user types are validated before they touch a path: subject ids must match
+:data:`SUBJECT_ID_RULE`; capture ids must be names this library makes
+(:data:`CAPTURE_ID_RULE`), so no path can leave the library root.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import re
+import shutil
+import uuid
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from motions import Skeleton, quat
+
+from .avatar import Avatar
+from .measurements import measure
+
+FORMAT = 1
+CAPTURE_FORMAT = 1
+SUBJECT_FORMAT = 1
+
+#: Subject ids: lower-case letters, digits, ``_`` and ``-``; 1 to 64 characters.
+SUBJECT_ID_RULE = r"[a-z0-9][a-z0-9_-]{0,63}"
+#: Capture ids: the UTC capture time, plus ``-N`` when that second is already taken.
+CAPTURE_ID_RULE = r"\d{4}-\d{2}-\d{2}T\d{6}Z(?:-[1-9][0-9]{0,5})?"
+CAPTURE_TIME_FORMAT = "%Y-%m-%dT%H%M%SZ"
+
+LIBRARY_FILE = "library.json"
+SUBJECTS_DIR = "subjects"
+CAPTURES_DIR = "captures"
+SUBJECT_FILE = "subject.json"
+CAPTURE_FILE = "capture.json"
+AVATAR_FILE = "avatar.glb"
+PREVIEW_FILE = "preview.png"
+SCANS_DIR = "scans"
+LOCK_FILE = ".lock"
+TMP_DIR = ".tmp"
+
+#: Seconds a writer waits for the lock before giving up with a LibraryError.
+LOCK_TIMEOUT_S = 120.0
+
+#: The points of :meth:`Library.add_capture` (in order) and :meth:`Library.add_subject`
+#: at which ``stage_hook`` is called. Test-only: crash-safety tests pause or kill the
+#: writer at each of them.
+CAPTURE_STAGES = ("locked", "staging-created", "glb-written", "preview-written",
+                  "scans-written", "capture-json-written", "before-rename", "after-rename",
+                  "done")
+SUBJECT_STAGES = ("subject-locked", "subject-staged", "subject-after-rename")
+
+#: Keys of ``Avatar.meta`` that the library sets: in avatar.glb and in loaded avatars they
+#: name the capture (``subject``, ``capture``, ``captured_at``).
+LIBRARY_META_KEYS = ("subject", "capture", "captured_at")
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+_HASH_CHUNK = 1 << 20
+
+
+# --------------------------------------------------------------------------- errors
+
+
+class LibraryError(ValueError):
+    """The library, a subject or a capture cannot be used as asked."""
+
+
+class InvalidSubjectId(LibraryError):
+    """A subject id breaks :data:`SUBJECT_ID_RULE`."""
+
+
+class InvalidCaptureId(LibraryError):
+    """A capture id is not a name this library makes."""
+
+
+class UnknownSubject(LibraryError):
+    """No subject with that id."""
+
+
+class UnknownCapture(LibraryError):
+    """No capture with that id."""
+
+
+class SubjectExists(LibraryError):
+    """``add_subject`` with an id that is taken."""
+
+
+class TopologyMismatch(LibraryError):
+    """A new capture's skeleton differs in joint names or parents from the subject's."""
+
+
+class DamagedCapture(LibraryError):
+    """A capture's files are missing, truncated, altered or do not parse."""
+
+
+class NoCapture(LibraryError):
+    """A subject has no readable capture."""
+
+
+# --------------------------------------------------------------------------- records
+
+
+@dataclass(frozen=True, eq=False)
+class Subject:
+    """One person in the library.
+
+    created: timezone-aware UTC datetime, or None when subject.json is damaged.
+    error: None, or what is wrong with subject.json (the subject's captures may still
+        be readable).
+    """
+
+    id: str
+    display_name: str
+    created: datetime | None
+    notes: str
+    path: Path
+    error: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Capture:
+    """One dated capture of a subject, as recorded in its capture.json.
+
+    captured_at: timezone-aware UTC datetime (from capture.json, or from the folder
+        name when capture.json is damaged).
+    meta: the avatar's metadata merged with the writer's (JSON-ready dict).
+    measurements: :func:`avatars.measurements.measure` of the avatar (JSON-ready dict).
+    files: {relative path: {"bytes": int, "sha256": hex str}} of every file written.
+    skeleton: {"names": [...], "parents": [...]}; the topology all captures share.
+    error: None, or what is wrong (naming the file); a capture with an error is
+        listed but not used by :meth:`Library.latest`.
+    """
+
+    subject_id: str
+    id: str
+    captured_at: datetime
+    path: Path
+    meta: dict = field(default_factory=dict)
+    measurements: dict = field(default_factory=dict)
+    files: dict = field(default_factory=dict)
+    skeleton: dict | None = None
+    written_at: datetime | None = None
+    pipeline_version: str | None = None
+    error: str | None = None
+
+    @property
+    def sort_key(self) -> tuple:
+        """Chronological order: capture time, then the ``-N`` suffix, then the id."""
+        suffix = self.id.rpartition("Z-")[2] if "Z-" in self.id else "0"
+        return (self.captured_at, int(suffix), self.id)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def default_root() -> Path:
+    """The library folder: ``$AVATAR_LIBRARY`` when set, else ``./avatar-library``."""
+    return Path(os.environ.get("AVATAR_LIBRARY") or "avatar-library")
+
+
+def validate_subject_id(subject_id) -> str:
+    """``subject_id`` when it matches :data:`SUBJECT_ID_RULE`, else InvalidSubjectId."""
+    if not isinstance(subject_id, str):
+        raise InvalidSubjectId(f"subject id {subject_id!r}: expected a string, got "
+                               f"{type(subject_id).__name__}")
+    if not re.fullmatch(SUBJECT_ID_RULE, subject_id):
+        raise InvalidSubjectId(
+            f"subject id {subject_id!r} is not allowed: ids are 1 to 64 characters of "
+            f"lower-case letters, digits, '_' and '-', starting with a letter or digit "
+            f"(rule {SUBJECT_ID_RULE})")
+    return subject_id
+
+
+def validate_capture_id(capture_id) -> str:
+    """``capture_id`` when it is a name this library makes (:data:`CAPTURE_ID_RULE`, a
+    real UTC time), else InvalidCaptureId."""
+    if not isinstance(capture_id, str):
+        raise InvalidCaptureId(f"capture id {capture_id!r}: expected a string, got "
+                               f"{type(capture_id).__name__}")
+    if re.fullmatch(CAPTURE_ID_RULE, capture_id):
+        try:
+            _time_of_capture_id(capture_id)
+            return capture_id
+        except ValueError:
+            pass
+    raise InvalidCaptureId(f"capture id {capture_id!r} is not a capture name: expected a UTC "
+                           f"time like 2026-12-13T101500Z, optionally with a suffix -N")
+
+
+def _time_of_capture_id(capture_id: str) -> datetime:
+    stamp = capture_id.split("Z", 1)[0] + "Z"
+    return datetime.strptime(stamp, CAPTURE_TIME_FORMAT).replace(tzinfo=UTC)
+
+
+def parse_time(value, what: str = "captured_at") -> datetime:
+    """A timezone-aware ``datetime`` or ISO-8601 string as a UTC datetime; naive times
+    (no offset) are refused since their instant is unknown."""
+    if isinstance(value, str):
+        try:
+            value = datetime.fromisoformat(value)
+        except ValueError:
+            raise LibraryError(f"{what}: {value!r} is not an ISO-8601 time") from None
+    if not isinstance(value, datetime):
+        raise LibraryError(f"{what}: expected a datetime or ISO-8601 string, got "
+                           f"{type(value).__name__}")
+    if value.tzinfo is None or value.utcoffset() is None:
+        raise LibraryError(f"{what}: {value.isoformat()} has no time zone; give an aware "
+                           f"datetime or an ISO string with an offset (e.g. ...Z or +01:00)")
+    return value.astimezone(UTC)
+
+
+def _iso(t: datetime) -> str:
+    return t.astimezone(UTC).isoformat().replace("+00:00", "Z")
+
+
+def _now() -> datetime:
+    return datetime.now(UTC)
+
+
+def _pipeline_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("rapid-avatar")
+    except PackageNotFoundError:
+        return "dev"
+
+
+def _json_bytes(obj, what: str) -> bytes:
+    try:
+        return (json.dumps(obj, indent=2, allow_nan=False) + "\n").encode("utf-8")
+    except (TypeError, ValueError) as exc:
+        raise LibraryError(f"{what}: not JSON-ready ({exc})") from None
+
+
+def _read_json(path: Path) -> dict:
+    """The JSON object in ``path``; ValueError/OSError with a short reason otherwise."""
+    with open(path, "rb") as f:
+        obj = json.loads(f.read().decode("utf-8"))
+    if not isinstance(obj, dict):
+        raise ValueError(f"expected a JSON object, found {type(obj).__name__}")
+    return obj
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, FileNotFoundError):
+        return "missing"
+    if isinstance(exc, OSError):
+        return f"unreadable ({exc.strerror or exc})"
+    if isinstance(exc, json.JSONDecodeError):
+        return f"not valid JSON ({exc.msg} at line {exc.lineno} column {exc.colno})"
+    if isinstance(exc, UnicodeDecodeError):
+        return "not UTF-8 text"
+    return str(exc)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write_file(path: Path, data: bytes) -> dict:
+    """Write ``data`` to a new file, fsync it; returns its {"bytes", "sha256"} record."""
+    with open(path, "xb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    return {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
+
+
+def _hash_file(path: Path, sync: bool = False) -> dict:
+    """The {"bytes", "sha256"} record of an existing file, read back in 1 MiB chunks;
+    sync: fsync it too."""
+    digest = hashlib.sha256()
+    size = 0
+    with open(path, "rb") as f:
+        while chunk := f.read(_HASH_CHUNK):
+            digest.update(chunk)
+            size += len(chunk)
+        if sync:
+            os.fsync(f.fileno())
+    return {"bytes": size, "sha256": digest.hexdigest()}
+
+
+def _preview_bytes(preview) -> bytes:
+    """PNG bytes from PNG bytes, a path to a PNG, or an (H, W, 3|4) uint8 image."""
+    if isinstance(preview, (bytes, bytearray, memoryview)):
+        data = bytes(preview)
+        what = "preview bytes"
+    elif isinstance(preview, (str, os.PathLike)):
+        try:
+            data = Path(preview).read_bytes()
+        except OSError as exc:
+            raise LibraryError(f"preview {str(preview)!r}: {_describe(exc)}") from None
+        what = f"preview {str(preview)!r}"
+    else:
+        image = np.asarray(preview)
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] not in (3, 4) \
+                or 0 in image.shape:
+            raise LibraryError(f"preview: expected PNG bytes, a path or an (H, W, 3 or 4) "
+                               f"uint8 image, got {image.dtype} {image.shape}")
+        from PIL import Image
+
+        out = io.BytesIO()
+        Image.fromarray(image).save(out, format="PNG")
+        return out.getvalue()
+    if not data.startswith(_PNG_SIGNATURE):
+        raise LibraryError(f"{what}: not a PNG file (no PNG signature)")
+    return data
+
+
+def _skeleton_record(skeleton: Skeleton) -> dict:
+    return {"names": list(skeleton.names), "parents": [int(p) for p in skeleton.parents]}
+
+
+def _topology_only(record) -> Skeleton:
+    """A Skeleton with the recorded names and parents (rest pose zero), for comparing
+    topologies; SkeletonError/TypeError/KeyError when the record is malformed."""
+    names, parents = record["names"], record["parents"]
+    j = len(names)
+    return Skeleton(names, parents, np.zeros((j, 3)), np.tile(quat.IDENTITY, (j, 1)))
+
+
+# --------------------------------------------------------------------------- library
+
+
+class Library:
+    """A library folder. Create with :meth:`open`.
+
+    root: the library folder (absolute).
+    stage_hook: test-only; when set, called with each name in :data:`CAPTURE_STAGES` /
+        :data:`SUBJECT_STAGES` as a write passes it (the crash-safety tests pause there
+        and SIGKILL the writer). None in normal use.
+    """
+
+    def __init__(self, root: Path, *, stage_hook: Callable[[str], None] | None = None):
+        self.root = Path(root).absolute()
+        self.stage_hook = stage_hook
+
+    def __repr__(self) -> str:
+        return f"Library({str(self.root)!r})"
+
+    # -- opening ----------------------------------------------------------------
+
+    @classmethod
+    def open(cls, root=None, create: bool = False, *,
+             stage_hook: Callable[[str], None] | None = None) -> Library:
+        """Open the library at ``root`` (default :func:`default_root`).
+
+        create: make the folder and ``library.json`` when absent (an existing folder
+            must then be empty or already a library).
+        Raises LibraryError naming the path when it is missing, not a library, or of an
+        unknown format.
+        """
+        lib = cls(default_root() if root is None else Path(root), stage_hook=stage_hook)
+        marker = lib.root / LIBRARY_FILE
+        if not marker.exists():
+            if not create:
+                if not lib.root.exists():
+                    raise LibraryError(f"library {str(lib.root)!r} does not exist "
+                                       f"(it is created when the first capture is added)")
+                raise LibraryError(f"{str(lib.root)!r} is not an avatar library "
+                                   f"({LIBRARY_FILE} is missing)")
+            lib._create()
+        lib._check_format()
+        return lib
+
+    def _refuse_foreign_folder(self) -> None:
+        """LibraryError when the root holds anything besides the library's own files
+        (never turn a folder of other things into a library)."""
+        others = {p.name for p in self.root.iterdir()} - {LOCK_FILE, TMP_DIR, SUBJECTS_DIR}
+        if others and not (self.root / LIBRARY_FILE).exists():
+            raise LibraryError(
+                f"{str(self.root)!r} is not empty and has no {LIBRARY_FILE}; refusing to "
+                f"make a library there (found {', '.join(sorted(others)[:3])})")
+
+    def _create(self) -> None:
+        if self.root.exists():
+            self._refuse_foreign_folder()
+        self.root.mkdir(parents=True, exist_ok=True)
+        with self._lock():
+            if (self.root / LIBRARY_FILE).exists():
+                return
+            self._refuse_foreign_folder()
+            (self.root / SUBJECTS_DIR).mkdir(exist_ok=True)
+            staging = self._new_staging()
+            _write_file(staging / LIBRARY_FILE, _json_bytes({"format": FORMAT}, LIBRARY_FILE))
+            os.rename(staging / LIBRARY_FILE, self.root / LIBRARY_FILE)
+            _fsync_dir(self.root)
+            staging.rmdir()
+
+    def _check_format(self) -> None:
+        path = self.root / LIBRARY_FILE
+        try:
+            fmt = _read_json(path).get("format")
+        except (OSError, ValueError) as exc:
+            raise LibraryError(f"{path}: {_describe(exc)}") from None
+        if fmt != FORMAT:
+            raise LibraryError(f"{path}: library format {fmt!r} is not supported "
+                               f"(this version reads format {FORMAT})")
+
+    # -- paths ------------------------------------------------------------------
+
+    def subject_path(self, subject_id: str) -> Path:
+        """The folder of a subject (validated id; may not exist)."""
+        return self.root / SUBJECTS_DIR / validate_subject_id(subject_id)
+
+    def capture_path(self, subject_id: str, capture_id: str) -> Path:
+        """The folder of a capture (validated ids; may not exist)."""
+        return self.subject_path(subject_id) / CAPTURES_DIR / validate_capture_id(capture_id)
+
+    def _existing_subject(self, subject_id: str) -> Path:
+        path = self.subject_path(subject_id)
+        if not path.is_dir():
+            raise UnknownSubject(f"subject {subject_id!r} is not in the library {str(self.root)!r}")
+        return path
+
+    # -- subjects ---------------------------------------------------------------
+
+    def subjects(self) -> list[Subject]:
+        """All subjects, sorted by id. Folders whose names are not subject ids are
+        ignored; a damaged subject.json gives a Subject with ``error`` set."""
+        folder = self.root / SUBJECTS_DIR
+        try:
+            names = [e.name for e in os.scandir(folder) if e.is_dir()]
+        except FileNotFoundError:
+            return []
+        return [self._read_subject(n) for n in sorted(names)
+                if re.fullmatch(SUBJECT_ID_RULE, n)]
+
+    def subject(self, subject_id: str) -> Subject:
+        """One subject (UnknownSubject when absent)."""
+        self._existing_subject(subject_id)
+        return self._read_subject(subject_id)
+
+    def _read_subject(self, subject_id: str) -> Subject:
+        path = self.root / SUBJECTS_DIR / subject_id
+        file = path / SUBJECT_FILE
+        try:
+            data = _read_json(file)
+            if data.get("id") != subject_id:
+                raise ValueError(f"records id {data.get('id')!r}, but the folder is "
+                                 f"{subject_id!r}")
+            created = parse_time(data["created"], "created")
+            name, notes = data.get("display_name") or subject_id, data.get("notes", "")
+            if not isinstance(name, str) or not isinstance(notes, str):
+                raise ValueError("display_name and notes must be strings")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            reason = f"no field {exc}" if isinstance(exc, KeyError) else _describe(exc)
+            return Subject(subject_id, subject_id, None, "", path,
+                           error=f"subject {subject_id!r}: {file}: {reason}")
+        return Subject(subject_id, name, created, notes, path)
+
+    def add_subject(self, subject_id: str, display_name: str | None = None,
+                    notes: str = "") -> Subject:
+        """Create a subject; SubjectExists when the id is taken. The folder appears
+        complete (subject.json and an empty captures/) in one rename."""
+        validate_subject_id(subject_id)
+        if display_name is not None and not isinstance(display_name, str):
+            raise LibraryError(f"subject {subject_id!r}: display_name must be a string")
+        if not isinstance(notes, str):
+            raise LibraryError(f"subject {subject_id!r}: notes must be a string")
+        record = {"format": SUBJECT_FORMAT, "id": subject_id,
+                  "display_name": display_name or subject_id, "created": _iso(_now()),
+                  "notes": notes}
+        target = self.subject_path(subject_id)
+        with self._lock():
+            self._stage("subject-locked")
+            self._clean_staging()
+            if target.exists():
+                raise SubjectExists(f"subject {subject_id!r} already exists in {str(self.root)!r}")
+            staging = self._new_staging()
+            (staging / CAPTURES_DIR).mkdir()
+            _write_file(staging / SUBJECT_FILE, _json_bytes(record, SUBJECT_FILE))
+            _fsync_dir(staging / CAPTURES_DIR)
+            _fsync_dir(staging)
+            self._stage("subject-staged")
+            if not target.parent.is_dir():
+                target.parent.mkdir()
+                _fsync_dir(self.root)
+            os.rename(staging, target)
+            self._stage("subject-after-rename")
+            _fsync_dir(target.parent)
+        return self._read_subject(subject_id)
+
+    # -- captures ---------------------------------------------------------------
+
+    def captures(self, subject_id: str) -> list[Capture]:
+        """The subject's captures, oldest first (by capture time, then id). A damaged
+        capture.json, or an avatar.glb missing or of the wrong size, gives a Capture with
+        ``error`` set; staging folders of unfinished writes are never listed."""
+        folder = self._existing_subject(subject_id) / CAPTURES_DIR
+        try:
+            names = [e.name for e in os.scandir(folder) if e.is_dir()]
+        except FileNotFoundError:
+            return []
+        found = [self._read_capture(subject_id, n) for n in names
+                 if re.fullmatch(CAPTURE_ID_RULE, n)]
+        return sorted(found, key=lambda c: c.sort_key)
+
+    def capture(self, subject_id: str, capture_id: str) -> Capture:
+        """One capture (UnknownCapture when absent; ``error`` set when damaged)."""
+        path = self.capture_path(subject_id, capture_id)
+        self._existing_subject(subject_id)
+        if not path.is_dir():
+            raise UnknownCapture(f"subject {subject_id!r} has no capture {capture_id!r}")
+        return self._read_capture(subject_id, capture_id)
+
+    def latest(self, subject_id: str) -> Capture:
+        """The newest capture without an error; NoCapture when there is none."""
+        all_ = self.captures(subject_id)
+        good = [c for c in all_ if c.error is None]
+        if not good:
+            damaged = f" ({len(all_)} damaged: {all_[-1].error})" if all_ else ""
+            raise NoCapture(f"subject {subject_id!r} has no readable capture{damaged}")
+        return good[-1]
+
+    def _read_capture(self, subject_id: str, capture_id: str) -> Capture:
+        path = self.root / SUBJECTS_DIR / subject_id / CAPTURES_DIR / capture_id
+        file = path / CAPTURE_FILE
+        try:
+            fallback_time = _time_of_capture_id(capture_id)
+        except ValueError:
+            fallback_time = datetime.min.replace(tzinfo=UTC)
+        where = f"capture {subject_id}/{capture_id}"
+        try:
+            data = _read_json(file)
+            fields = self._capture_fields(data, subject_id, capture_id)
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            reason = f"no field {exc}" if isinstance(exc, KeyError) else _describe(exc)
+            return Capture(subject_id, capture_id, fallback_time, path,
+                           error=f"{where}: {file}: {reason}")
+        capture = Capture(subject_id, capture_id, path=path, **fields)
+        problem = self._avatar_file_problem(capture)
+        if problem:
+            return Capture(subject_id, capture_id, path=path, **fields,
+                           error=f"{where}: {problem}")
+        return capture
+
+    @staticmethod
+    def _capture_fields(data: dict, subject_id: str, capture_id: str) -> dict:
+        """Capture fields from capture.json's object; ValueError/KeyError when it does
+        not describe this capture."""
+        if data.get("format") != CAPTURE_FORMAT:
+            raise ValueError(f"capture format {data.get('format')!r} is not supported "
+                             f"(this version reads format {CAPTURE_FORMAT})")
+        if data.get("subject") != subject_id or data.get("id") != capture_id:
+            raise ValueError(f"records {data.get('subject')!r}/{data.get('id')!r}, but the "
+                             f"folder is {subject_id!r}/{capture_id!r}")
+        files = data["files"]
+        entry = files.get(AVATAR_FILE) if isinstance(files, dict) else None
+        if not isinstance(entry, dict) or not isinstance(entry.get("bytes"), int) \
+                or not isinstance(entry.get("sha256"), str):
+            raise ValueError(f"files[{AVATAR_FILE!r}] needs 'bytes' and 'sha256'")
+        captured_at = parse_time(data["captured_at"])
+        if captured_at.strftime(CAPTURE_TIME_FORMAT) != capture_id.partition("Z")[0] + "Z":
+            raise ValueError(f"captured_at {data['captured_at']!r} does not match the folder "
+                             f"name {capture_id!r}")
+        written = data.get("written_at")
+        return {
+            "captured_at": captured_at,
+            "meta": dict(data.get("meta") or {}),
+            "measurements": dict(data.get("measurements") or {}),
+            "files": dict(files),
+            "skeleton": data.get("skeleton"),
+            "written_at": parse_time(written, "written_at") if written else None,
+            "pipeline_version": data.get("pipeline_version"),
+        }
+
+    @staticmethod
+    def _avatar_file_problem(capture: Capture) -> str | None:
+        """None when avatar.glb has the size capture.json records (one stat; the sha256
+        is checked by :meth:`load`), else the problem."""
+        path = capture.path / AVATAR_FILE
+        expected = capture.files[AVATAR_FILE]
+        try:
+            size = path.stat().st_size
+        except OSError as exc:
+            return f"{path}: {_describe(exc)}"
+        if size != expected["bytes"]:
+            kind = "truncated" if size < expected["bytes"] else "wrong size"
+            return f"{path}: {kind}: expected {expected['bytes']} bytes, found {size}"
+        return None
+
+    # -- writing ------------------------------------------------------------------
+
+    def add_capture(self, subject_id: str, avatar: Avatar, captured_at, preview=None,
+                    scans=None, meta: Mapping[str, Any] | None = None) -> Capture:
+        """Add a dated capture of an existing subject, atomically.
+
+        avatar: the rigged avatar; its skeleton must have the same joint names and
+            parents as the subject's earlier captures (else TopologyMismatch).
+        captured_at: timezone-aware datetime or ISO-8601 string with an offset. The
+            capture id is its UTC time (``2026-12-13T101500Z``), with ``-1``, ``-2``, ...
+            appended when that second is already taken.
+        preview: PNG bytes, a path to a PNG, or an (H, W, 3|4) uint8 image; optional.
+        scans: a folder copied into the capture's ``scans/``; optional.
+        meta: JSON-ready dict merged (shallowly) over ``avatar.meta``; the keys in
+            :data:`LIBRARY_META_KEYS` are the library's own (recorded in capture.json's
+            top level, stamped into avatar.glb and into loaded avatars) and are dropped.
+        Returns the Capture as listed afterwards.
+        """
+        validate_subject_id(subject_id)
+        if not isinstance(avatar, Avatar):
+            raise LibraryError(f"subject {subject_id!r}: avatar must be an avatars.Avatar, got "
+                               f"{type(avatar).__name__}")
+        when = parse_time(captured_at)
+        if meta is not None and not isinstance(meta, Mapping):
+            raise LibraryError(f"subject {subject_id!r}: meta must be a dict, got "
+                               f"{type(meta).__name__}")
+        merged = {k: v for k, v in {**dict(avatar.meta), **dict(meta or {})}.items()
+                  if k not in LIBRARY_META_KEYS}
+        _json_bytes(merged, f"subject {subject_id!r}: meta")
+        preview_png = None if preview is None else _preview_bytes(preview)
+        scans_dir = None if scans is None else self._scans_source(scans)
+        measurements = measure(avatar)
+        with self._lock():
+            self._stage("locked")
+            self._existing_subject(subject_id)
+            self._clean_staging()
+            self._check_topology(subject_id, avatar.skeleton)
+            capture_id = self._free_capture_id(subject_id, when)
+            record = {
+                "format": CAPTURE_FORMAT, "subject": subject_id, "id": capture_id,
+                "captured_at": _iso(when), "written_at": None,
+                "pipeline_version": _pipeline_version(), "files": {},
+                "skeleton": _skeleton_record(avatar.skeleton),
+                "measurements": measurements, "meta": merged,
+            }
+            stamped = avatar.with_meta(**{**merged, "subject": subject_id,
+                                          "capture": capture_id, "captured_at": _iso(when)})
+            self._write_capture(subject_id, capture_id, stamped, record, preview_png,
+                                scans_dir)
+        return self._read_capture(subject_id, capture_id)
+
+    def _write_capture(self, subject_id: str, capture_id: str, avatar: Avatar, record: dict,
+                       preview_png: bytes | None, scans_dir: Path | None) -> None:
+        """Stage the capture's files, fsync them, rename the folder into place (under
+        the lock). A Python error on the way removes the staging folder; a crash leaves
+        it for the next writer to remove."""
+        staging = self._new_staging()
+        renamed = False
+        try:
+            self._stage("staging-created")
+            self._stage_files(staging, avatar, record, preview_png, scans_dir)
+            self._stage("before-rename")
+            captures_dir = self.subject_path(subject_id) / CAPTURES_DIR
+            if not captures_dir.is_dir():
+                captures_dir.mkdir()
+                _fsync_dir(captures_dir.parent)
+            os.rename(staging, captures_dir / capture_id)
+            renamed = True
+        finally:
+            if not renamed:  # a Python error (disk full, bad avatar): leave nothing behind
+                shutil.rmtree(staging, ignore_errors=True)
+        self._stage("after-rename")
+        _fsync_dir(captures_dir)
+        self._stage("done")
+
+    def _stage_files(self, staging: Path, avatar: Avatar, record: dict,
+                     preview_png: bytes | None, scans_dir: Path | None) -> None:
+        """Write and fsync every file of the capture into ``staging``, capture.json last
+        (it records the others' sizes and sha256), then fsync the folder."""
+        from . import gltf
+
+        files = record["files"]
+        files[AVATAR_FILE] = _write_file(staging / AVATAR_FILE, gltf.to_glb_bytes(avatar))
+        self._stage("glb-written")
+        if preview_png is not None:
+            files[PREVIEW_FILE] = _write_file(staging / PREVIEW_FILE, preview_png)
+        self._stage("preview-written")
+        if scans_dir is not None:
+            files.update(_copy_scans(scans_dir, staging / SCANS_DIR))
+        self._stage("scans-written")
+        record["written_at"] = _iso(_now())
+        _write_file(staging / CAPTURE_FILE, _json_bytes(record, CAPTURE_FILE))
+        self._stage("capture-json-written")
+        _fsync_dir(staging)
+
+    @staticmethod
+    def _scans_source(scans) -> Path:
+        if not isinstance(scans, (str, os.PathLike)):
+            raise LibraryError(f"scans: expected a path to a folder, got {type(scans).__name__}")
+        path = Path(scans)
+        if not path.is_dir():
+            raise LibraryError(f"scans {str(path)!r}: not a folder")
+        return path
+
+    def _check_topology(self, subject_id: str, skeleton: Skeleton) -> None:
+        """TopologyMismatch when ``skeleton`` differs in names/parents from the newest
+        readable capture's recorded skeleton (nothing to compare with: accepted)."""
+        for capture in reversed(self.captures(subject_id)):
+            if capture.error is not None:
+                continue
+            try:
+                reference = _topology_only(capture.skeleton)
+            except (ValueError, TypeError, KeyError):
+                continue
+            difference = skeleton.topology_difference(reference)
+            if difference:
+                raise TopologyMismatch(
+                    f"subject {subject_id!r}: the new avatar's skeleton (this one) differs from "
+                    f"that of capture {capture.id} (the other): {difference}; all "
+                    f"captures of a subject must share joint names and parents")
+            return
+
+    def _free_capture_id(self, subject_id: str, when: datetime) -> str:
+        base = when.strftime(CAPTURE_TIME_FORMAT)
+        folder = self.subject_path(subject_id) / CAPTURES_DIR
+        candidate, n = base, 0
+        while (folder / candidate).exists():
+            n += 1
+            candidate = f"{base}-{n}"
+        return validate_capture_id(candidate)
+
+    # -- loading ------------------------------------------------------------------
+
+    def load(self, capture: Capture | tuple[str, str] | str, capture_id: str | None = None
+             ) -> Avatar:
+        """The avatar of a capture: ``load(capture)``, ``load((subject_id, capture_id))``
+        or ``load(subject_id, capture_id)``.
+
+        capture.json is re-read and avatar.glb checked against its recorded size and
+        sha256 before parsing. Raises DamagedCapture naming the file and the problem
+        (missing, truncated: expected N bytes, found M; checksum mismatch; glTF parse
+        error), UnknownCapture/UnknownSubject/Invalid*Id for bad names.
+        """
+        subject_id, capture_id = self._capture_ref(capture, capture_id)
+        record = self.capture(subject_id, capture_id)
+        if record.error is not None:
+            raise DamagedCapture(record.error)
+        data = self._verified_avatar_bytes(record)
+        from . import gltf
+
+        path = record.path / AVATAR_FILE
+        try:
+            avatar, _clips = gltf.read_bytes(data, str(path))
+        except ValueError as exc:
+            raise DamagedCapture(f"capture {subject_id}/{capture_id}: {path} does not parse "
+                                 f"as glTF: {exc}") from None
+        return avatar.with_meta(**{**record.meta, "subject": subject_id, "capture": capture_id,
+                                   "captured_at": _iso(record.captured_at)})
+
+    @staticmethod
+    def _capture_ref(capture, capture_id) -> tuple[str, str]:
+        if isinstance(capture, Capture):
+            return capture.subject_id, capture.id
+        if isinstance(capture, tuple) and len(capture) == 2 and capture_id is None:
+            return capture
+        if isinstance(capture, str) and capture_id is not None:
+            return capture, capture_id
+        raise LibraryError(f"load: expected a Capture, (subject_id, capture_id) or "
+                           f"subject_id, capture_id; got {capture!r}")
+
+    def _verified_avatar_bytes(self, capture: Capture) -> bytes:
+        path = capture.path / AVATAR_FILE
+        where = f"capture {capture.subject_id}/{capture.id}"
+        expected = capture.files[AVATAR_FILE]
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            raise DamagedCapture(f"{where}: {path}: {_describe(exc)}") from None
+        if len(data) != expected["bytes"]:
+            kind = "truncated" if len(data) < expected["bytes"] else "wrong size"
+            raise DamagedCapture(f"{where}: {path}: {kind}: expected {expected['bytes']} "
+                                 f"bytes, found {len(data)}")
+        digest = hashlib.sha256(data).hexdigest()
+        if digest != expected["sha256"]:
+            raise DamagedCapture(f"{where}: {path}: checksum mismatch: sha256 is "
+                                 f"{digest[:16]}..., {CAPTURE_FILE} records "
+                                 f"{expected['sha256'][:16]}...")
+        return data
+
+    def verify(self, capture: Capture | tuple[str, str] | str,
+               capture_id: str | None = None) -> None:
+        """Check every file recorded in capture.json (size and sha256) without parsing;
+        raises DamagedCapture naming the first bad file."""
+        subject_id, capture_id = self._capture_ref(capture, capture_id)
+        record = self.capture(subject_id, capture_id)
+        if record.error is not None:
+            raise DamagedCapture(record.error)
+        where = f"capture {subject_id}/{capture_id}"
+        for rel, expected in sorted(record.files.items()):
+            path = record.path / rel
+            try:
+                found = _hash_file(path)
+            except OSError as exc:
+                raise DamagedCapture(f"{where}: {path}: {_describe(exc)}") from None
+            if found["bytes"] != expected.get("bytes"):
+                raise DamagedCapture(f"{where}: {path}: expected {expected.get('bytes')} "
+                                     f"bytes, found {found['bytes']}")
+            if found["sha256"] != expected.get("sha256"):
+                raise DamagedCapture(f"{where}: {path}: checksum mismatch")
+
+    # -- timeline -----------------------------------------------------------------
+
+    def timeline(self, subject_id: str) -> list[dict]:
+        """One JSON-ready row per capture, oldest first: ``capture``, ``captured_at``
+        (ISO UTC), ``height_m``, ``arm_span_m``, ``surface_area_m2``, ``volume_m3``,
+        ``bone_lengths_m`` (from capture.json; None where absent) and ``error`` (None, or
+        the problem of a damaged capture)."""
+        rows = []
+        for c in self.captures(subject_id):
+            m = c.measurements
+            rows.append({
+                "capture": c.id, "captured_at": _iso(c.captured_at),
+                "height_m": m.get("height_m"), "arm_span_m": m.get("arm_span_m"),
+                "surface_area_m2": m.get("surface_area_m2"), "volume_m3": m.get("volume_m3"),
+                "bone_lengths_m": m.get("bone_lengths_m"), "error": c.error,
+            })
+        return rows
+
+    # -- writer plumbing ------------------------------------------------------------
+
+    def _lock(self):
+        from filelock import FileLock, Timeout
+
+        lock = FileLock(self.root / LOCK_FILE, timeout=LOCK_TIMEOUT_S)
+        try:
+            return lock.acquire()
+        except Timeout:
+            raise LibraryError(f"{self.root / LOCK_FILE}: another writer has held the library "
+                               f"lock for more than {LOCK_TIMEOUT_S:g} s") from None
+
+    def _stage(self, name: str) -> None:
+        if self.stage_hook is not None:
+            self.stage_hook(name)
+
+    def _new_staging(self) -> Path:
+        tmp = self.root / TMP_DIR
+        if not tmp.is_dir():
+            tmp.mkdir()
+            _fsync_dir(self.root)
+        path = tmp / uuid.uuid4().hex
+        path.mkdir()
+        return path
+
+    def _clean_staging(self) -> None:
+        """Remove what crashed writers left in .tmp (call with the lock held)."""
+        tmp = self.root / TMP_DIR
+        try:
+            entries = list(os.scandir(tmp))
+        except FileNotFoundError:
+            return
+        for entry in entries:
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path)
+            else:
+                os.unlink(entry.path)
+
+
+def _copy_scans(source: Path, target: Path) -> dict:
+    """Copy the folder ``source`` to ``target``, fsyncing every file and folder; returns
+    {"scans/<relative path>": {"bytes", "sha256"}}."""
+    shutil.copytree(source, target)
+    files = {}
+    for folder, _dirs, names in os.walk(target):
+        for name in sorted(names):
+            path = Path(folder) / name
+            rel = path.relative_to(target).as_posix()
+            files[f"{SCANS_DIR}/{rel}"] = _hash_file(path, sync=True)
+        _fsync_dir(Path(folder))
+    return files
