@@ -63,7 +63,7 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, glb, args, needle):
     assert lines[0].startswith("avatar: error:") and needle in lines[0]
 
 
-def test_library_commands_and_root_precedence(tmp_path, glb, monkeypatch, capsys):
+def test_library_commands_and_root_precedence(tmp_path, glb, monkeypatch, capsys, gltf_validator):
     env_lib, flag_lib = tmp_path / "env-lib", tmp_path / "flag-lib"
     monkeypatch.setenv("AVATAR_LIBRARY", str(env_lib))
     assert main(["library", "add", str(glb), "--subject", "bob", "--date",
@@ -89,6 +89,7 @@ def test_library_commands_and_root_precedence(tmp_path, glb, monkeypatch, capsys
     out = tmp_path / "back.glb"
     assert main(["library", "export", "bob", str(out)]) == 0
     assert gltf.read(out)[0].mesh.vertex_count == 386
+    gltf_validator(out, env_lib / "subjects" / "bob" / "captures" / "2026-12-01T100000Z" / "avatar.glb")
     # default root when neither is given: ./avatar-library
     monkeypatch.delenv("AVATAR_LIBRARY")
     monkeypatch.chdir(tmp_path)
