@@ -63,7 +63,8 @@ VRM_BONES: tuple[str, ...] = tuple(b for b, _ in CANONICAL_BONES) + (
 
 #: Joint positions of the canonical T-pose as fractions of body height, (x, y, z):
 #: rounded adult proportions after Winter's anthropometric segment table (hip joint at
-#: 0.53 H, knee 0.285 H, ankle 0.039 H, shoulder joint 0.815 H, arm span = H).
+#: 0.53 H, knee 0.285 H, ankle 0.039 H, ball of the foot 0.08 H ahead of the ankle,
+#: shoulder joint 0.815 H, arm span = H).
 _T_POSE_FRACTIONS: dict[str, tuple[float, float, float]] = {
     "hips": (0.0, 0.530, 0.0),
     "spine": (0.0, 0.580, 0.0),
@@ -78,7 +79,7 @@ _T_POSE_FRACTIONS: dict[str, tuple[float, float, float]] = {
     "leftUpperLeg": (0.052, 0.500, 0.0),
     "leftLowerLeg": (0.052, 0.285, 0.0),
     "leftFoot": (0.052, 0.039, 0.0),
-    "leftToes": (0.052, 0.010, 0.105),
+    "leftToes": (0.052, 0.010, 0.080),
 }
 
 
