@@ -79,14 +79,20 @@ class Clip:
         """(T,) seconds of each frame, read-only."""
         return frozen(np.arange(self.frame_count) / self.fps)
 
-    def sample(self, times, loop: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    def sample(self, times, loop: bool = False, interpolation: str = "slerp"
+               ) -> tuple[np.ndarray, np.ndarray]:
         """Pose at arbitrary times, for many characters at once.
 
         times: (N,) seconds; outside ``[0, duration]`` they clamp, or wrap when
             ``loop`` (a looping clip's last frame is taken to equal its first).
-        Returns rotations (N, J, 4) (slerp between neighbouring frames) and root
-        translations (N, 3) (linear).
+        interpolation: "slerp" (exact arc, the default) or "nlerp" (normalised linear
+            interpolation on the short arc, as the runtime's ClipBank does).
+        Returns rotations (N, J, 4) (interpolated between neighbouring frames) and root
+        translations (N, 3) (linear). Each character's result depends only on its own
+        time: sampling N characters at once equals sampling them one by one, exactly.
         """
+        if interpolation not in ("slerp", "nlerp"):
+            raise ClipError(f"interpolation: expected 'slerp' or 'nlerp', got {interpolation!r}")
         times = np.atleast_1d(np.asarray(times, dtype=np.float64))
         if times.ndim != 1:
             raise ClipError(f"times: expected shape (N,), got {times.shape}")
@@ -101,7 +107,53 @@ class Clip:
         f = np.mod(f, last) if loop else np.clip(f, 0.0, last)
         i0 = np.minimum(np.floor(f).astype(np.int64), last - 1)
         a = f - i0
-        rot = quat.slerp(self.rotations[i0], self.rotations[i0 + 1], a[:, None])
+        if interpolation == "slerp":
+            rot = quat.slerp(self.rotations[i0], self.rotations[i0 + 1], a[:, None])
+        else:
+            q0, q1 = self.rotations[i0], self.rotations[i0 + 1]
+            q1 = np.where(np.sum(q0 * q1, axis=-1, keepdims=True) < 0, -q1, q1)
+            rot = q0 * (1.0 - a)[:, None, None] + q1 * a[:, None, None]
+            rot /= np.linalg.norm(rot, axis=-1, keepdims=True)
         root = (self.root_translation[i0] * (1.0 - a)[:, None]
                 + self.root_translation[i0 + 1] * a[:, None])
         return rot, root
+
+    # -- derived clips (implemented in motions.ops) ---------------------------------------
+
+    def replace(self, **changes) -> Clip:
+        """A copy with some fields replaced (validated like a new clip)."""
+        fields = dict(skeleton=self.skeleton, fps=self.fps, rotations=self.rotations,
+                      root_translation=self.root_translation, name=self.name, contacts=self.contacts)
+        unknown = set(changes) - set(fields)
+        if unknown:
+            raise ClipError(f"replace: unknown field(s) {sorted(unknown)}; fields are {sorted(fields)}")
+        fields.update(changes)
+        return Clip(**fields)
+
+    def slice(self, start: int = 0, stop: int | None = None) -> Clip:
+        """Frames ``start:stop`` as a new clip (e.g. ``clip.slice(1)`` drops a T-pose frame 0)."""
+        t = self.frame_count
+        s = slice(start, stop).indices(t)
+        if s[1] - s[0] <= 0:
+            raise ClipError(f"slice: frames {start}:{stop} of a {t}-frame clip are empty")
+        sl = slice(s[0], s[1])
+        return self.replace(rotations=self.rotations[sl], root_translation=self.root_translation[sl],
+                            contacts=None if self.contacts is None else self.contacts[sl])
+
+    def resample(self, fps: float) -> Clip:
+        """The clip at a new frame rate (see :func:`motions.ops.resample`)."""
+        from .ops import resample
+
+        return resample(self, fps)
+
+    def mirror(self, pairs: dict[str, str] | None = None) -> Clip:
+        """The clip mirrored left/right (see :func:`motions.ops.mirror`)."""
+        from .ops import mirror
+
+        return mirror(self, pairs)
+
+    def split_root_motion(self, heading_smoothing: float = 0.0):
+        """(in-place clip, RootMotion) (see :func:`motions.ops.split_root_motion`)."""
+        from .ops import split_root_motion
+
+        return split_root_motion(self, heading_smoothing)

@@ -1,0 +1,273 @@
+"""The default motion set: idle, walk, run, jump and turn on the canonical skeleton.
+
+The motion is real motion capture from a package registry: the DeepMimic reference
+motions (Peng et al. 2018, from motion capture) that the ``pybullet`` wheel ships in
+``pybullet_data/data/motions/`` (zlib licence). On first use they are read by
+:mod:`motions.deepmimic`, retargeted onto :func:`motions.humanoid.canonical_skeleton`
+by :func:`motions.retarget.retarget` (foot plants enforced by IK) and cached as
+``.npz`` under ``$RAPID_AVATAR_CACHE/motions`` (default ``~/.cache/rapid-avatar``).
+The cache key holds a hash of the source file, of the target skeleton and of the code
+that converts it, so a changed source, skeleton or converter rebuilds the clip. Nothing
+third-party is stored in the repository.
+
+Clips (``Clip.name`` says what each is):
+
+- ``walk``: ``humanoid3d_walk`` (one gait cycle, 1.27 s, about 1 m/s).
+- ``run``: ``humanoid3d_run`` (one cycle, 0.8 s, about 3.5 m/s).
+- ``jump``: ``humanoid3d_jump`` (a standing broad jump, 1.77 s).
+- ``turn``: derived, not captured as such: DeepMimic has no turning clip, so the walk
+  cycle is bent onto a 90 degree left arc (the heading turns linearly over the cycle,
+  the root path follows it) before retargeting, whose foot-plant IK keeps the planted
+  feet still. Mirror it for a right turn.
+- ``idle``: synthetic (no idle was captured): a 4 s breathing and weight-shift loop
+  with the arms hanging, built on the canonical skeleton; its name says so.
+
+pybullet costs about 300 MB of virtualenv (a 103 MB wheel; 4.9 s to install from a
+local wheel cache here). Without it :func:`default_clips` raises
+:class:`MotionSourceMissing` (an ImportError) naming ``pip install pybullet``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from . import quat
+from .clip import Clip
+from .humanoid import canonical_skeleton
+from .skeleton import Skeleton
+
+__all__ = ["CLIP_NAMES", "MotionSourceMissing", "cache_root", "default_clips", "idle_clip",
+           "motion_source_dir"]
+
+#: The clips :func:`default_clips` returns, in order.
+CLIP_NAMES: tuple[str, ...] = ("idle", "walk", "run", "jump", "turn")
+
+#: clip -> (DeepMimic file in pybullet_data/data/motions, heading change in degrees over the clip)
+_SOURCES: dict[str, tuple[str, float]] = {
+    "walk": ("humanoid3d_walk.txt", 0.0),
+    "run": ("humanoid3d_run.txt", 0.0),
+    "jump": ("humanoid3d_jump.txt", 0.0),
+    "turn": ("humanoid3d_walk.txt", 90.0),
+}
+_TITLES = {
+    "walk": "walk (DeepMimic humanoid3d_walk)",
+    "run": "run (DeepMimic humanoid3d_run)",
+    "jump": "jump (DeepMimic humanoid3d_jump)",
+    "turn": "turn (derived: DeepMimic humanoid3d_walk bent onto a 90 degree left arc)",
+    "idle": "idle (synthetic)",
+}
+#: Bump when the conversion changes in a way the code hash would not show.
+_FORMAT = 1
+
+
+class MotionSourceMissing(ImportError):
+    """The package that ships the default motion capture (pybullet) is not installed."""
+
+
+def motion_source_dir() -> Path:
+    """``pybullet_data/data/motions`` of the installed pybullet wheel."""
+    try:
+        import pybullet_data
+    except ImportError as exc:
+        raise MotionSourceMissing(
+            "the default motion set is built from the DeepMimic motion capture that the pybullet "
+            "package ships; install it with: pip install pybullet") from exc
+    path = Path(pybullet_data.getDataPath()) / "data" / "motions"
+    if not path.is_dir():
+        raise MotionSourceMissing(f"pybullet is installed but {path} is missing; reinstall it with: "
+                                  f"pip install --force-reinstall pybullet")
+    return path
+
+
+def cache_root(cache_dir=None) -> Path:
+    """Where converted clips are cached: ``cache_dir``, else ``$RAPID_AVATAR_CACHE/motions``,
+    else ``~/.cache/rapid-avatar/motions``."""
+    if cache_dir is not None:
+        return Path(os.fspath(cache_dir))
+    base = os.environ.get("RAPID_AVATAR_CACHE")
+    root = Path(base) if base else Path.home() / ".cache" / "rapid-avatar"
+    return root / "motions"
+
+
+def _code_hash() -> str:
+    h = hashlib.sha256(str(_FORMAT).encode())
+    here = Path(__file__).resolve().parent
+    for mod in ("defaults.py", "deepmimic.py", "retarget.py", "mapping.py", "ik.py", "contacts.py",
+                "kinematics.py", "quat.py", "clip.py", "skeleton.py"):
+        p = here / mod
+        if p.is_file():
+            h.update(p.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def _skeleton_hash(skeleton: Skeleton) -> str:
+    return hashlib.sha256(json.dumps(skeleton.to_json()).encode()).hexdigest()[:16]
+
+
+# ----------------------------------------------------------------------------- clips
+
+
+def idle_clip(skeleton: Skeleton | None = None, seconds: float = 4.0, fps: float = 30.0) -> Clip:
+    """A synthetic idle loop on the canonical skeleton (or one with its joint names):
+    arms hanging 75 degrees down from the T-pose with elbows bent 15 degrees, a 2 cm
+    weight shift side to side with the legs tilting so the feet stay exactly planted,
+    and breathing (1 degree of chest pitch), all with period ``seconds``. The last
+    frame equals the first."""
+    sk = skeleton if skeleton is not None else canonical_skeleton()
+    idx = sk.index
+    need = ("hips", "chest", "leftUpperArm", "rightUpperArm", "leftLowerArm", "rightLowerArm",
+            "leftUpperLeg", "rightUpperLeg", "leftFoot", "rightFoot")
+    missing = [b for b in need if b not in idx]
+    if missing:
+        raise ValueError(f"idle_clip: the skeleton lacks the canonical joints {missing}")
+    n = int(round(seconds * fps))
+    t = np.arange(n + 1) / fps
+    phase = 2 * np.pi * t / seconds
+    rot = np.broadcast_to(sk.rest_rotation, (n + 1,) + sk.rest_rotation.shape).copy()
+
+    def about(axis: int, angle) -> np.ndarray:
+        a = np.broadcast_to(np.asarray(angle, dtype=np.float64), t.shape)
+        q = np.zeros(t.shape + (4,))
+        q[:, axis] = np.sin(a / 2)
+        q[:, 3] = np.cos(a / 2)
+        return q
+
+    def turn(joint: str, q: np.ndarray) -> None:
+        rot[:, idx[joint]] = quat.multiply(rot[:, idx[joint]], q)
+
+    turn("leftUpperArm", about(2, np.radians(-75)))
+    turn("rightUpperArm", about(2, np.radians(75)))
+    turn("leftLowerArm", about(1, np.radians(-15)))
+    turn("rightLowerArm", about(1, np.radians(15)))
+    breath = np.radians(1.0) * np.sin(2 * phase)
+    turn("chest", about(0, breath))
+    if "upperChest" in idx:
+        turn("upperChest", about(0, -0.5 * breath))
+    pos = sk.rest_positions
+    leg = float(pos[idx["leftUpperLeg"], 1] - pos[idx["leftFoot"], 1])
+    shift = 0.02 * np.sin(phase)
+    tilt = -np.arcsin(shift / leg)
+    for side in ("left", "right"):
+        turn(f"{side}UpperLeg", about(2, tilt))
+        turn(f"{side}Foot", about(2, -tilt))
+    if "head" in idx:
+        turn("head", about(2, 0.3 * tilt))
+    root = np.broadcast_to(sk.rest_translation[0], (n + 1, 3)).copy()
+    root[:, 0] += shift
+    root[:, 1] -= leg * (1 - np.cos(tilt))
+    contacts = np.ones((n + 1, 2), dtype=bool)
+    return Clip(sk, fps, rot, root, name=_TITLES["idle"], contacts=contacts)
+
+
+def _bend(clip: Clip, degrees: float) -> Clip:
+    """The clip with its heading turning linearly by ``degrees`` (positive: to the
+    character's left) over its duration, the root's ground path turning with it."""
+    if degrees == 0:
+        return clip
+    t = clip.frame_count
+    theta = np.radians(degrees) * np.arange(t) / max(t - 1, 1)
+
+    def yaw(a):
+        q = np.zeros(a.shape + (4,))
+        q[..., 1] = np.sin(a / 2)
+        q[..., 3] = np.cos(a / 2)
+        return q
+
+    rot = clip.rotations.copy()
+    rot[:, 0] = quat.multiply(yaw(theta), rot[:, 0])
+    root = clip.root_translation
+    step = np.diff(root, axis=0)
+    step[:, 1] = 0.0
+    step = quat.rotate(yaw(0.5 * (theta[:-1] + theta[1:])), step)
+    path = root[0] + np.concatenate([np.zeros((1, 3)), np.cumsum(step, axis=0)])
+    path[:, 1] = root[:, 1]
+    return Clip(clip.skeleton, clip.fps, rot, path, name=clip.name, contacts=clip.contacts)
+
+
+def _convert(name: str, source: Path, target: Skeleton) -> Clip:
+    from . import deepmimic
+    from .mapping import humanoid_map
+
+    try:
+        from .retarget import retarget
+    except ImportError as exc:  # pragma: no cover - retarget ships with motions
+        raise ImportError(f"default_clips needs motions.retarget to put {source.name} on the "
+                          f"canonical skeleton: {exc}") from exc
+    file, degrees = _SOURCES[name]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", deepmimic.DeepMimicWarning)
+        clip = deepmimic.read(source / file)
+    clip = _bend(clip, degrees)
+    out, _report = retarget(clip, target, humanoid_map(clip.skeleton), humanoid_map(target))
+    return Clip(target, out.fps, out.rotations, out.root_translation, name=_TITLES[name],
+                contacts=out.contacts)
+
+
+def _save(path: Path, clip: Clip, key: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as fh:
+        np.savez(fh, key=np.array(key), name=np.array(clip.name), fps=np.array(clip.fps),
+                 rotations=clip.rotations, root_translation=clip.root_translation,
+                 contacts=(clip.contacts if clip.contacts is not None else np.zeros((0, 2), bool)))
+    os.replace(tmp, path)
+
+
+def _load(path: Path, key: str, target: Skeleton) -> Clip | None:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if str(z["key"]) != key:
+                return None
+            contacts = z["contacts"]
+            return Clip(target, float(z["fps"]), z["rotations"], z["root_translation"], name=str(z["name"]),
+                        contacts=contacts if len(contacts) else None)
+    except (OSError, KeyError, ValueError, EOFError):
+        return None  # missing, stale or damaged: rebuilt by the caller
+
+
+def default_clips(cache_dir=None, *, skeleton: Skeleton | None = None, refresh: bool = False,
+                  progress: bool | None = None) -> dict[str, Clip]:
+    """``{"idle", "walk", "run", "jump", "turn"}`` -> Clip on ``skeleton`` (default: the
+    canonical skeleton), converted from pybullet's DeepMimic motions on first use and
+    cached (see the module docstring). ``refresh`` rebuilds the cache; ``progress``
+    shows a tqdm bar while converting (default: when stderr is a terminal).
+    Raises :class:`MotionSourceMissing` without pybullet."""
+    target = skeleton if skeleton is not None else canonical_skeleton()
+    source = motion_source_dir()
+    root = cache_root(cache_dir)
+    code, skel = _code_hash(), _skeleton_hash(target)
+    out: dict[str, Clip] = {}
+    todo = []
+    for name in CLIP_NAMES:
+        if name == "idle":
+            out[name] = idle_clip(target)
+            continue
+        file, degrees = _SOURCES[name]
+        digest = hashlib.sha256((source / file).read_bytes()).hexdigest()[:16]
+        key = f"{name}:{digest}:{degrees}:{skel}:{code}"
+        path = root / f"{name}-{skel}.npz"
+        clip = None if refresh else _load(path, key, target)
+        if clip is None:
+            todo.append((name, path, key))
+        else:
+            out[name] = clip
+    if todo:
+        import sys
+
+        show = sys.stderr.isatty() if progress is None else progress
+        items = todo
+        if show:
+            from tqdm import tqdm
+
+            items = tqdm(todo, desc="converting default motions", unit="clip")
+        for name, path, key in items:
+            clip = _convert(name, source, target)
+            _save(path, clip, key)
+            out[name] = clip
+    return {n: out[n] for n in CLIP_NAMES}

@@ -1,0 +1,116 @@
+"""The default motion set, converted from the DeepMimic motions that pybullet ships."""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+from motions import canonical_skeleton, defaults, forward_kinematics, quat
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("motion-cache")
+
+
+@pytest.fixture(scope="module")
+def clips(cache):
+    pytest.importorskip("pybullet_data", reason="pybullet is not installed: pip install pybullet "
+                                                "(it ships the DeepMimic motions the defaults come from)")
+    return defaults.default_clips(cache, progress=False)
+
+
+def _positions(clip):
+    return forward_kinematics(clip.skeleton, clip.rotations, clip.root_translation)[..., :3, 3]
+
+
+def test_the_set_is_on_the_canonical_skeleton(clips):
+    assert tuple(clips) == ("idle", "walk", "run", "jump", "turn")
+    target = canonical_skeleton()
+    for name, clip in clips.items():
+        assert clip.skeleton.topology_difference(target) is None, name
+        np.testing.assert_allclose(clip.skeleton.rest_translation, target.rest_translation)
+        assert np.all(np.isfinite(clip.rotations)) and np.all(np.isfinite(clip.root_translation)), name
+        assert clip.frame_count >= 20 and clip.fps > 0
+    assert "synthetic" in clips["idle"].name
+    assert "DeepMimic" in clips["walk"].name and "derived" in clips["turn"].name
+
+
+@pytest.mark.parametrize("name, metres", [("walk", 1.0), ("run", 2.5)])
+def test_locomotion_moves_forward(clips, name, metres):
+    clip = clips[name]
+    travel = clip.root_translation[-1] - clip.root_translation[0]
+    assert travel[2] > metres and abs(travel[0]) < 0.15 * travel[2], travel
+    speed = travel[2] / clip.duration
+    assert (0.7 if name == "walk" else 2.5) < speed < (1.6 if name == "walk" else 5.0)
+    facing = quat.rotate(clip.rotations[:, 0], np.array([0.0, 0.0, 1.0]))
+    assert np.all(facing[:, 2] > 0.8)  # the pelvis swings (the run: up to 32 degrees) but faces +Z
+
+
+def test_jump_leaves_the_ground(clips):
+    clip = clips["jump"]
+    s = clip.skeleton
+    p = _positions(clip)
+    feet = p[:, [s.index["leftFoot"], s.index["rightFoot"]], 1]
+    rest = s.rest_positions[s.index["leftFoot"], 1]
+    lowest = feet.min(axis=1)
+    assert lowest.max() > rest + 0.15  # both feet 15 cm and more above their standing height
+    assert lowest[0] < rest + 0.03 and lowest[-1] < rest + 0.03  # standing before and after
+
+
+def test_turn_turns_left_by_about_90_degrees(clips):
+    clip = clips["turn"]
+    fwd = quat.rotate(clip.rotations[:, 0], np.array([0.0, 0.0, 1.0]))
+    yaw = np.degrees(np.unwrap(np.arctan2(fwd[:, 0], fwd[:, 2])))
+    assert 75 < yaw[-1] - yaw[0] < 110
+    travel = clip.root_translation[-1] - clip.root_translation[0]
+    assert travel[0] > 0.4 and travel[2] > 0.4  # along an arc to the character's left (+X)
+
+
+def test_idle_loops_and_keeps_the_feet_planted(clips):
+    clip = clips["idle"]
+    np.testing.assert_allclose(clip.rotations[0], clip.rotations[-1], atol=1e-12)
+    s = clip.skeleton
+    p = _positions(clip)
+    for foot in ("leftFoot", "rightFoot"):
+        track = p[:, s.index[foot]]
+        assert np.ptp(track, axis=0).max() < 1e-6, foot
+    hands = p[:, s.index["leftHand"], 1]
+    assert np.all(hands < s.rest_positions[s.index["leftHand"], 1] - 0.3)  # arms hang down
+    hips = p[:, s.index["hips"], 0]
+    assert 0.03 < np.ptp(hips) < 0.05  # the weight shifts 2 cm each way
+
+
+def test_second_call_reads_the_cache(clips, cache, monkeypatch):
+    def boom(*args):
+        raise AssertionError("converted again instead of reading the cache")
+
+    monkeypatch.setattr(defaults, "_convert", boom)
+    again = defaults.default_clips(cache, progress=False)
+    for name in clips:
+        np.testing.assert_array_equal(again[name].rotations, clips[name].rotations)
+        np.testing.assert_array_equal(again[name].root_translation, clips[name].root_translation)
+        assert again[name].name == clips[name].name
+
+
+def test_a_damaged_cache_file_is_rebuilt(clips, cache):
+    files = sorted(cache.glob("walk-*.npz"))
+    assert len(files) == 1
+    files[0].write_bytes(b"not an npz")
+    again = defaults.default_clips(cache, progress=False)
+    np.testing.assert_array_equal(again["walk"].rotations, clips["walk"].rotations)
+
+
+def test_cache_location(monkeypatch, tmp_path):
+    monkeypatch.setenv("RAPID_AVATAR_CACHE", str(tmp_path))
+    assert defaults.cache_root() == tmp_path / "motions"
+    assert defaults.cache_root(tmp_path / "x") == tmp_path / "x"
+
+
+def test_without_pybullet_the_error_says_how_to_install_it(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "pybullet_data", None)  # import fails as if not installed
+    with pytest.raises(defaults.MotionSourceMissing, match="pip install pybullet"):
+        defaults.default_clips(tmp_path)
+    assert issubclass(defaults.MotionSourceMissing, ImportError)
