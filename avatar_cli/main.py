@@ -137,6 +137,67 @@ def cmd_library_export(args) -> int:
     return 0
 
 
+def _motion_store(args):
+    import os
+
+    from motions.store import MotionStore
+
+    return MotionStore(Path(args.motions or os.environ.get("AVATAR_MOTIONS") or "avatar-motions"))
+
+
+def cmd_motions_list(args) -> int:
+    from motions.defaults import CLIP_NAMES
+
+    store = _motion_store(args)
+    rows = [{"name": n, "source": "default"} for n in CLIP_NAMES]
+    for n in store.names():
+        clip = store.load(n)
+        rows.append({"name": n, "source": str(store.path(n)), "title": clip.name,
+                     "frames": clip.frame_count, "fps": clip.fps, "duration": clip.duration,
+                     "joints": clip.skeleton.joint_count})
+    if args.json:
+        _print_json(rows)
+        return 0
+    for r in rows:
+        if r["source"] == "default":
+            print(f"{r['name']:<20} default motion set (real DeepMimic mocap; idle synthetic)")
+        else:
+            print(f"{r['name']:<20} {r['duration']:7.2f} s  {r['frames']:>5} frames at "
+                  f"{r['fps']:g} fps, {r['joints']} joints  ({r['title']})")
+    return 0
+
+
+def cmd_motions_import(args) -> int:
+    from avatars.animation import load_motion
+
+    store = _motion_store(args)
+    clips = load_motion(args.file, scale=args.scale, up=args.up, fps=args.fps)
+    names = [args.name] if len(clips) == 1 else [f"{args.name}-{i}" for i in range(len(clips))]
+    for name, clip in zip(names, clips):
+        path = store.save(name, clip, overwrite=args.force)
+        print(f"imported {args.file} as {name!r}: {clip.frame_count} frames at {clip.fps:g} fps, "
+              f"{clip.duration:.2f} s, {clip.skeleton.joint_count} joints -> {path}")
+    return 0
+
+
+def cmd_motions_retarget(args) -> int:
+    from avatars.animation import retarget_file
+
+    result = retarget_file(args.source, args.onto, args.out, scale=args.scale, up=args.up,
+                           fps=args.fps, ik=not args.no_ik, store=_motion_store(args),
+                           source_map=args.source_map, target_map=args.target_map,
+                           report=args.report)
+    for clip, rep in zip(result.clips, result.reports):
+        before = "/".join(f"{x:.1f}" for x in rep.sliding_before_mm)
+        after = "/".join(f"{x:.1f}" for x in rep.sliding_after_mm)
+        print(f"{clip.name}: {clip.frame_count} frames; foot sliding (left/right) {before} mm "
+              f"per frame before IK, {after} after; bone direction error "
+              f"{rep.direction_error_mean_deg:.2f} deg mean")
+    print(f"wrote {args.out} in {result.seconds:.2f} s" +
+          (f"; report {args.report}" if args.report else ""))
+    return 0
+
+
 # ------------------------------------------------------------------ parser
 
 
@@ -183,6 +244,40 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("out")
     s.add_argument("--capture", help="capture id (default the latest)")
     s.set_defaults(func=cmd_library_export)
+
+    mot = sub.add_parser("motions", help="motion clips: list, import, retarget")
+    msub = mot.add_subparsers(dest="motions_command", required=True)
+
+    def with_store(parser):
+        parser.add_argument("--motions", help="folder of imported motions (default "
+                            "$AVATAR_MOTIONS or ./avatar-motions)")
+        return parser
+
+    def with_bvh(parser):
+        parser.add_argument("--scale", type=float, default=1.0,
+                            help="BVH units to metres (CMU: 0.056444)")
+        parser.add_argument("--up", choices=("y", "z"), default="y", help="the BVH file's up axis")
+        parser.add_argument("--fps", type=float, help="override a BVH header's frame rate")
+        return parser
+
+    s = with_store(msub.add_parser("list", help="default and imported clips"))
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_motions_list)
+    s = with_bvh(with_store(msub.add_parser("import", help="store a BVH/glTF/DeepMimic clip")))
+    s.add_argument("file")
+    s.add_argument("--name", required=True)
+    s.add_argument("--force", action="store_true", help="replace a stored clip of that name")
+    s.set_defaults(func=cmd_motions_import)
+    s = with_bvh(with_store(msub.add_parser(
+        "retarget", help="put a motion onto a rigged character and write a GLB")))
+    s.add_argument("source", help="a .bvh/.glb/.gltf/.txt file or a clip name")
+    s.add_argument("--onto", required=True, help="the rigged target character (.glb/.gltf)")
+    s.add_argument("-o", "--out", required=True, help="output .glb/.gltf")
+    s.add_argument("--no-ik", action="store_true", help="skip the foot-plant IK stage")
+    s.add_argument("--report", help="write a JSON report here")
+    s.add_argument("--source-map", help="JSON {vrm_bone: joint} override for the source")
+    s.add_argument("--target-map", help="JSON {vrm_bone: joint} override for the target")
+    s.set_defaults(func=cmd_motions_retarget)
     return p
 
 

@@ -1,0 +1,107 @@
+"""Motion onto avatars: load clips from any supported source and retarget them onto an
+avatar's own skeleton. This is where ``motions`` (which never imports ``avatars``) and
+the glTF reader meet, so the command line only calls these functions.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+
+from motions import Clip, bvh, deepmimic, humanoid_map
+from motions.defaults import CLIP_NAMES, default_clips
+from motions.retarget import RetargetReport, RetargetSettings, retarget
+from motions.store import MotionStore
+
+from . import gltf
+from .avatar import Avatar
+
+MOTION_SUFFIXES = {".bvh": "BVH", ".glb": "glTF", ".gltf": "glTF", ".txt": "DeepMimic",
+                   ".json": "DeepMimic"}
+
+
+class MotionSourceError(ValueError):
+    """A motion source that is neither a readable file nor a known clip name."""
+
+
+def load_motion(source, *, scale: float = 1.0, up: str = "y", fps: float | None = None,
+                store: MotionStore | None = None) -> list[Clip]:
+    """Clips from ``source``: a ``.bvh``, ``.glb``/``.gltf`` (its animations), or DeepMimic
+    ``.txt``/``.json`` file, or the name of a stored or default clip.
+
+    scale, up, fps: for BVH only (units to metres, the file's up axis, a frame-rate
+    override for files whose header is wrong).
+    """
+    path = Path(str(source))
+    suffix = path.suffix.lower()
+    if suffix in MOTION_SUFFIXES:
+        if not path.is_file():
+            raise FileNotFoundError(f"motion file {str(path)!r} does not exist")
+        if suffix == ".bvh":
+            return [bvh.read(path, scale=scale, up=up, fps=fps)]
+        if suffix in (".glb", ".gltf"):
+            _avatar, clips = gltf.read(path)
+            if not clips:
+                raise MotionSourceError(f"{path.name}: the file has no animations")
+            return clips
+        return [deepmimic.read(path)]
+    name = str(source)
+    if store is not None and store.root.is_dir() and name in store.names():
+        return [store.load(name)]
+    if name in CLIP_NAMES:
+        return [default_clips()[name]]
+    stored = store.names() if store is not None else []
+    raise MotionSourceError(
+        f"motion {name!r}: not a file ({', '.join(sorted(MOTION_SUFFIXES))}) and not a known "
+        f"clip (default: {', '.join(CLIP_NAMES)}; stored: {', '.join(stored) or 'none'})")
+
+
+@dataclass(frozen=True)
+class RetargetResult:
+    """Clips on the avatar's skeleton and what retargeting measured for each."""
+
+    clips: list[Clip]
+    reports: list[RetargetReport]
+    seconds: float
+
+    def to_json(self) -> dict:
+        return {"seconds": self.seconds,
+                "clips": [{"name": c.name, "frames": c.frame_count, "fps": c.fps,
+                           "duration_s": c.duration, **r.to_json()}
+                          for c, r in zip(self.clips, self.reports)]}
+
+
+def retarget_onto(clips, avatar: Avatar, *, ik: bool = True, source_map=None,
+                  target_map=None, settings: RetargetSettings | None = None) -> RetargetResult:
+    """Retarget each clip onto ``avatar.skeleton`` (maps: :func:`motions.humanoid_map`,
+    with optional override dicts or JSON files)."""
+    t0 = time.perf_counter()
+    target = humanoid_map(avatar.skeleton, target_map)
+    out, reports = [], []
+    for clip in clips:
+        source = humanoid_map(clip.skeleton, source_map)
+        new, report = retarget(clip, avatar.skeleton, source, target, ik=ik, settings=settings)
+        out.append(new)
+        reports.append(report)
+    return RetargetResult(out, reports, time.perf_counter() - t0)
+
+
+def retarget_file(source, onto, out, *, scale: float = 1.0, up: str = "y",
+                  fps: float | None = None, ik: bool = True, store: MotionStore | None = None,
+                  source_map=None, target_map=None, report=None) -> RetargetResult:
+    """Write ``out`` (glTF/GLB): the mesh and skin of ``onto`` with ``source``'s motion
+    retargeted onto it; optionally a JSON report (sliding before/after IK, bone-direction
+    error, timings)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gltf.GltfWarning)
+        avatar, _ = gltf.read(onto)
+    clips = load_motion(source, scale=scale, up=up, fps=fps, store=store)
+    result = retarget_onto(clips, avatar, ik=ik, source_map=source_map, target_map=target_map)
+    gltf.write(out, avatar, result.clips)
+    if report is not None:
+        Path(report).write_text(json.dumps({"source": str(source), "onto": str(onto),
+                                            "out": str(out), **result.to_json()}, indent=2))
+    return result

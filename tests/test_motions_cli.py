@@ -1,0 +1,60 @@
+"""``avatar motions list|import|retarget`` on the real data."""
+
+import json
+
+import pytest
+
+from avatar_cli.main import main
+from avatars import gltf
+
+CMU = 0.056444  # CMU ASF length unit in metres
+
+
+def test_import_list_and_retarget_onto_cesium_man(shared_data, tmp_path, capsys, gltf_validator,
+                                                  monkeypatch):
+    monkeypatch.setenv("AVATAR_MOTIONS", str(tmp_path / "motions"))
+    walk = shared_data / "bvh" / "cmu" / "cmu_131_01_start_walk_stop.bvh"
+    assert main(["motions", "import", str(walk), "--name", "startstop", "--scale", str(CMU)]) == 0
+    assert "994 frames at 120 fps" in capsys.readouterr().out
+    assert main(["motions", "list", "--json"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    names = [r["name"] for r in rows]
+    assert names[:5] == ["idle", "walk", "run", "jump", "turn"] and "startstop" in names
+    stored = next(r for r in rows if r["name"] == "startstop")
+    assert stored["frames"] == 994 and stored["fps"] == 120
+
+    out, report = tmp_path / "cesium-walk.glb", tmp_path / "report.json"
+    cesium = shared_data / "gltf" / "CesiumMan.glb"
+    assert main(["motions", "retarget", "startstop", "--onto", str(cesium), "-o", str(out),
+                 "--report", str(report)]) == 0
+    gltf_validator(out)
+    avatar, clips = gltf.read(out)
+    assert avatar.mesh.vertex_count == 3273 and len(clips) == 1
+    assert clips[0].frame_count == 994
+    rep = json.loads(report.read_text())["clips"][0]
+    assert max(rep["sliding_after_mm"]) <= 5.0
+    assert rep["direction_error_mean_deg"] <= 2.0
+    assert {"sliding_before_mm", "timings", "direction_error_max_deg"} <= set(rep)
+
+
+def test_retarget_without_ik_and_from_a_file(shared_data, tmp_path, capsys):
+    out = tmp_path / "figure.glb"
+    src = shared_data / "deepmimic" / "humanoid3d_run.txt"
+    assert main(["motions", "retarget", str(src), "--onto",
+                 str(shared_data / "gltf" / "RiggedFigure.glb"), "-o", str(out), "--no-ik"]) == 0
+    assert "before IK" in capsys.readouterr().out
+    assert len(gltf.read(out)[1]) == 1
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["motions", "retarget", "nope", "--onto", "{x}", "-o", "{tmp}/o.glb"], "motion 'nope'"),
+    (["motions", "import", "{tmp}/missing.bvh", "--name", "m"], "does not exist"),
+    (["motions", "import", "{bvh}", "--name", "Bad/Name"], "must match"),
+])
+def test_motions_bad_input_exit_2(shared_data, tmp_path, capsys, monkeypatch, args, needle):
+    monkeypatch.setenv("AVATAR_MOTIONS", str(tmp_path / "motions"))
+    fill = {"tmp": tmp_path, "x": shared_data / "gltf" / "CesiumMan.glb",
+            "bvh": shared_data / "bvh" / "cmu" / "cmu_02_walk.bvh"}
+    assert main([a.format(**fill) for a in args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and needle in err[0]
