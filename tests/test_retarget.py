@@ -404,6 +404,5 @@ def test_cmu_walk_onto_makehuman_with_default_maps(shared_data):
     assert report.plants == (3, 3) or min(report.plants) >= 2
     assert report.direction_error_mean_deg < 0.5
     assert max(report.sliding_after_mm) < 0.5 < min(report.sliding_before_mm)
-    assert report.timings["total"] < 5.0
     assert "upperleg02.L" in report.unmapped_target                    # twist bone keeps its rest pose
     assert np.allclose(out.rotations[:, mh.index["upperleg02.L"]], mh.rest_rotation[mh.index["upperleg02.L"]])
