@@ -198,6 +198,27 @@ def cmd_motions_retarget(args) -> int:
     return 0
 
 
+def cmd_capture(args) -> int:
+    from capture.session import SessionSettings, capture_session, open_device, simulated_session
+
+    settings = SessionSettings(frames_per_pose=args.frames_per_pose)
+    if args.simulate:
+        result = simulated_session(args.simulate, args.session, seed=args.seed,
+                                   reduced=args.reduced, session_settings=settings)
+    else:
+        sensor = open_device(args.device)
+        try:
+            result = capture_session(sensor, args.session, settings)
+        finally:
+            close = getattr(sensor, "close", None)
+            if close is not None:
+                close()
+    done = ", ".join(f"{p} ({result.frames.get(p, 0)} frames)" for p in result.poses)
+    print(f"session {result.root}: {done}" +
+          (f"; resumed, kept {', '.join(result.skipped)}" if result.skipped else ""))
+    return 0
+
+
 # ------------------------------------------------------------------ parser
 
 
@@ -244,6 +265,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("out")
     s.add_argument("--capture", help="capture id (default the latest)")
     s.set_defaults(func=cmd_library_export)
+
+    s = sub.add_parser("capture", help="record the four key poses (simulated or a real sensor)")
+    src = s.add_mutually_exclusive_group(required=True)
+    src.add_argument("--simulate", metavar="SUBJECT",
+                     help="a built-in virtual subject (e.g. human, makehuman-average_female) or a mesh file")
+    src.add_argument("--device", choices=("kinect", "realsense", "azure"))
+    s.add_argument("--session", required=True, help="folder for the recorded session (resumed if present)")
+    s.add_argument("--frames-per-pose", type=int, default=200)
+    s.add_argument("--seed", type=int, default=0, help="simulation seed")
+    s.add_argument("--reduced", action="store_true", help="simulate at 320x240 (fast)")
+    s.set_defaults(func=cmd_capture)
 
     mot = sub.add_parser("motions", help="motion clips: list, import, retarget")
     msub = mot.add_subparsers(dest="motions_command", required=True)
