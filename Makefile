@@ -7,8 +7,8 @@ VENV := .venv
 PY := $(VENV)/bin/python
 VALIDATOR := tools/gltf-validator
 # Headless OpenGL (Mesa EGL / llvmpipe), libusb for pyusb and Open3D, OpenMP for Open3D,
-# Node.js for the Khronos glTF validator.
-SYSTEM_PACKAGES := libegl1 libgl1-mesa-dri libegl-mesa0 libusb-1.0-0 libgomp1 nodejs npm
+# Node.js for the Khronos glTF validator, Xvfb for the window path's test.
+SYSTEM_PACKAGES := libegl1 libgl1-mesa-dri libegl-mesa0 libusb-1.0-0 libgomp1 nodejs npm xvfb
 PYTEST_ARGS ?=
 
 .PHONY: test demo setup system-packages lint bench clean
