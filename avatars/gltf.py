@@ -468,6 +468,34 @@ def _unique_names(raw: list[str | None], nodes: list[int]) -> list[str]:
     return names
 
 
+def _topological_order(skin_joints: list[int], node_parent: np.ndarray) -> list[int]:
+    """Indices into ``skin_joints`` with every joint after its nearest joint ancestor:
+    the skin's own order when it already is (our files, most exporters), else a
+    depth-first walk that keeps the skin's order among siblings."""
+    in_skin = {n: k for k, n in enumerate(skin_joints)}
+
+    def joint_parent(n: int) -> int:
+        p = node_parent[n]
+        while p >= 0 and p not in in_skin:
+            p = node_parent[p]
+        return in_skin.get(p, -1) if p >= 0 else -1
+
+    parent = [joint_parent(n) for n in skin_joints]
+    if all(p < k for k, p in enumerate(parent)):
+        return list(range(len(skin_joints)))
+    children: list[list[int]] = [[] for _ in skin_joints]
+    for k, p in enumerate(parent):
+        if p >= 0:
+            children[p].append(k)
+    order: list[int] = []
+    stack = [k for k, p in enumerate(parent) if p < 0][::-1]
+    while stack:
+        k = stack.pop()
+        order.append(k)
+        stack.extend(children[k][::-1])
+    return order
+
+
 def read(path, *, rebind: bool = True) -> tuple[Avatar, list[Clip]]:
     """Read a rigged character and its animations.
 
@@ -507,12 +535,11 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
 
     # -- skeleton: skin joints in topological order -----------------------------
     node_parent = _node_parents(d)
-    depth = _depths(node_parent)
     skin_joints = list(skin.joints or [])
     if not skin_joints or len(set(skin_joints)) != len(skin_joints) or \
             min(skin_joints) < 0 or max(skin_joints) >= len(doc.nodes):
         raise d.fail(f"skin {mesh_node.skin} has an invalid joint list {skin_joints[:8]}...")
-    order = sorted(range(len(skin_joints)), key=lambda k: (depth[skin_joints[k]], k))
+    order = _topological_order(skin_joints, node_parent)
     joint_nodes = [skin_joints[k] for k in order]
     remap = np.empty(len(skin_joints), np.int64)
     remap[order] = np.arange(len(order))

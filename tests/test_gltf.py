@@ -246,3 +246,45 @@ def test_cesium_man_keeps_its_texture_and_stands_up(shared_data):
     # Z-up inside a rotated parent node: applied, so the man stands along +Y.
     assert hi[1] - lo[1] == pytest.approx(1.5, abs=0.05)
     assert lo[1] == pytest.approx(0.0, abs=0.02)
+
+
+def test_branching_skeleton_reads_back_in_its_own_joint_order(tmp_path, gltf_validator):
+    """Joint order survives the round trip for a tree (not only a chain): the canonical
+    humanoid, whose depth-first order differs from a breadth-first one."""
+    from avatars import Avatar, SkinnedMesh, normalize_weights
+    from motions import canonical_skeleton
+
+    skel = canonical_skeleton()
+    rest = skel.rest_positions
+    verts = np.concatenate([rest + d for d in ([0.02, 0, 0], [0, 0.02, 0], [0, 0, 0.02])])
+    j = len(rest)
+    faces = np.stack([np.arange(j), np.arange(j) + j, np.arange(j) + 2 * j], 1)
+    joints, weights = normalize_weights(np.tile(np.arange(j)[:, None], (3, 4)) * [1, 0, 0, 0],
+                                        np.tile([1.0, 0, 0, 0], (3 * j, 1)))
+    avatar = Avatar(SkinnedMesh(verts, faces, joints, weights, np.linalg.inv(skel.rest_global)), skel)
+    back, _ = gltf.read(gltf.write(tmp_path / "canonical.glb", avatar))
+    assert back.skeleton.topology_difference(skel) is None
+    assert np.array_equal(back.mesh.joints, avatar.mesh.joints)
+    gltf_validator(tmp_path / "canonical.glb")
+
+
+def test_skin_listing_children_first_is_reordered_topologically(tmp_path):
+    a = tube_avatar(joints=3)
+    doc = pygltflib.GLTF2().load_binary(str(gltf.write(tmp_path / "t.glb", a)))
+    doc.skins[0].joints = [2, 1, 0]   # children before parents; IBMs and JOINTS_0 follow
+    blob = bytearray(doc.binary_blob())
+    ibm = doc.accessors[doc.skins[0].inverseBindMatrices]
+    off = doc.bufferViews[ibm.bufferView].byteOffset
+    mats = np.frombuffer(bytes(blob[off:off + 3 * 64]), np.float32).reshape(3, 16)[::-1].copy()
+    blob[off:off + 3 * 64] = mats.tobytes()
+    jacc = doc.accessors[doc.meshes[0].primitives[0].attributes.JOINTS_0]
+    joff = doc.bufferViews[jacc.bufferView].byteOffset
+    jts = np.frombuffer(bytes(blob[joff:joff + jacc.count * 8]), np.uint16).reshape(-1, 4).copy()
+    w = a.mesh.weights
+    jts = np.where(w > 0, 2 - jts.astype(np.int64), 0).astype(np.uint16)
+    blob[joff:joff + jacc.count * 8] = jts.tobytes()
+    doc.set_binary_blob(bytes(blob))
+    doc.save_binary(str(tmp_path / "shuffled.glb"))
+    b, _ = gltf.read(tmp_path / "shuffled.glb")
+    assert b.skeleton.names == a.skeleton.names
+    assert np.allclose(b.mesh.vertices, a.mesh.vertices, atol=1e-6)
