@@ -1,0 +1,149 @@
+"""Auto-rigging timings and memory (printed, never asserted).
+
+    python benchmarks/bench_rig.py [--vertices 334000] [--repeats 1]
+
+Rigs the MakeHuman body (13,380 vertices) and a subdivided copy of it (about 334K
+vertices, ``trimesh.remesh.subdivide_to_size``), with both weight methods, each case in
+a fresh subprocess so that its peak resident memory (``ru_maxrss``) is its own. Per
+stage: wall time (voxelize, skeleton, weights, assemble), the peak memory above the
+process's baseline after imports and mesh loading, and the joint error against the
+MakeHuman joint cubes. Goals: <= 1 s at 13K, <= 10 s and <= 1 GB at 334K, on 2 cores.
+Pinocchio's figures on this kind of machine (REFERENCES.md) are printed beside them.
+
+Needs ``../shared/data/makehuman`` (skips with a message when it is absent).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+PINOCCHIO = {"13k": "1.9 s, 53 MB", "334k": "106 s, 1.65 GB (95 s in the weight solve's ordering)",
+             "joint error": "3.2 cm mean"}
+
+
+def _subdivided(vertices, faces, target: int):
+    import trimesh
+
+    # Edge length for about ``target`` vertices: vertex count ~ 1 / edge^2.
+    edge = 0.004 * (343968 / target) ** 0.5
+    return trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=edge, max_iter=20)
+
+
+def run_case(size: str, method: str, target: int) -> dict:
+    """One case, in this process (the child): rig and report."""
+    import numpy as np
+
+    from capture.rigging import RigSettings, WeightSettings, rig_mesh
+    from capture.rigging import makehuman_truth as mt
+
+    body = mt.truth_body()
+    v, f = body.vertices, body.faces
+    if size == "big":
+        v, f = _subdivided(v, f, target)
+    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    settings = RigSettings(weights=WeightSettings(method=method))
+    t = time.perf_counter()
+    avatar, report = rig_mesh(v, f, settings=settings)
+    wall = time.perf_counter() - t
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    pos = dict(zip(avatar.skeleton.names, avatar.skeleton.rest_positions))
+    err = np.array([np.linalg.norm(pos[k] - p) for k, p in body.joints.items()])
+    return {"vertices": int(len(v)), "method": method, "wall_s": wall, "timings": report.timings,
+            "peak_rss_mb": peak, "baseline_rss_mb": base_rss, "voxel_mm": report.voxel_size * 1000,
+            "voxels": report.voxel_count, "mean_err_cm": float(err.mean() * 100),
+            "max_err_cm": float(err.max() * 100), "confidence": report.confidence}
+
+
+def traced_stages(size: str, method: str, target: int) -> dict:
+    """Per-stage peak traced (numpy/Python) allocation, in a second child."""
+    from capture.rigging import RigSettings, WeightSettings, rig_mesh
+    from capture.rigging import makehuman_truth as mt
+
+    body = mt.truth_body()
+    v, f = body.vertices, body.faces
+    if size == "big":
+        v, f = _subdivided(v, f, target)
+    _, report = rig_mesh(v, f, settings=RigSettings(weights=WeightSettings(method=method),
+                                                    trace_memory=True))
+    return report.stage_peak_mb
+
+
+def child(args) -> None:
+    out = run_case(args.size, args.method, args.vertices) if args.what == "run" else \
+        traced_stages(args.size, args.method, args.vertices)
+    print(json.dumps(out))
+
+
+def spawn(what: str, size: str, method: str, target: int) -> dict:
+    cmd = [sys.executable, __file__, "--child", what, "--size", size, "--method", method,
+           "--vertices", str(target)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
+                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    if proc.returncode != 0:
+        raise RuntimeError(f"case {size}/{method} failed:\n{proc.stderr[-2000:]}")
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vertices", type=int, default=334_000, help="size of the subdivided body")
+    ap.add_argument("--repeats", type=int, default=1, help="runs per case (best wall time kept)")
+    ap.add_argument("--child", choices=["run", "trace"], help=argparse.SUPPRESS)
+    ap.add_argument("--size", default="small", help=argparse.SUPPRESS)
+    ap.add_argument("--method", default="heat", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.child:
+        args.what = args.child
+        child(args)
+        return
+    from capture.rigging import makehuman_truth as mt
+
+    try:
+        mt.load_base()
+    except mt.MakeHumanDataError as exc:
+        print(f"skipped: {exc}")
+        return
+    print(f"bench_rig: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"Python {platform.python_version()}")
+    rows = []
+    for size in ("small", "big"):
+        for method in ("heat", "geodesic"):
+            runs = [spawn("run", size, method, args.vertices) for _ in range(max(1, args.repeats))]
+            best = min(runs, key=lambda r: r["wall_s"])
+            best["stage_peak_mb"] = spawn("trace", size, method, args.vertices)
+            rows.append(best)
+    print()
+    head = (f"{'vertices':>9} {'weights':>8} {'total s':>8} {'voxel s':>8} {'skel s':>7} {'wts s':>7} "
+            f"{'peak MB':>8} {'+base MB':>8} {'voxel':>7} {'err mean/max cm':>16}")
+    print(head)
+    print("-" * len(head))
+    for r in rows:
+        t = r["timings"]
+        print(f"{r['vertices']:>9,} {r['method']:>8} {t['total']:>8.2f} {t['voxelize']:>8.2f} "
+              f"{t['skeleton']:>7.2f} {t['weights']:>7.2f} {r['peak_rss_mb']:>8.0f} "
+              f"{r['peak_rss_mb'] - r['baseline_rss_mb']:>8.0f} {r['voxel_mm']:>5.1f}mm "
+              f"{r['mean_err_cm']:>7.2f} / {r['max_err_cm']:.2f}")
+    print()
+    print("traced peak allocation per stage (numpy/Python, MiB; SuperLU's own buffers are not traced):")
+    for r in rows:
+        print(f"  {r['vertices']:>9,} {r['method']:>8}: "
+              + ", ".join(f"{k} {v:.0f}" for k, v in r["stage_peak_mb"].items()))
+    print()
+    print("goals: <= 1 s at 13K; <= 10 s and <= 1 GB at 334K (2 cores)")
+    print(f"Pinocchio here: 13K {PINOCCHIO['13k']}; 334K {PINOCCHIO['334k']}; "
+          f"joints {PINOCCHIO['joint error']} from the MakeHuman truth")
+
+
+if __name__ == "__main__":
+    main()

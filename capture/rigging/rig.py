@@ -1,0 +1,272 @@
+"""One-click rigging: a humanoid mesh in, a rigged :class:`avatars.Avatar` out.
+
+``rig_mesh(mesh)`` runs the three stages (voxelisation by depth carving, anatomically
+guided skeleton fit, skinning weights) and returns the avatar with a
+:class:`RigReport` (joint positions, per-stage wall times, peak memory, the fit's
+confidence). The avatar is in the project's frame (+Y up, facing +Z, its left on
++X): a mesh with another up or front axis is rotated into it (``RigSettings.up`` /
+``front``; the rotation is in the report), nothing is translated. Its skeleton has
+the canonical humanoid topology (``motions.humanoid.CANONICAL_BONES``: the same
+names and parents for every capture of every subject) with identity rest rotations
+and joint offsets from the fitted positions, so the rest pose is the mesh's own pose
+and ``inverse_bind = inv(rest_global)``.
+"""
+
+from __future__ import annotations
+
+import resource
+import time
+import tracemalloc
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from avatars import Avatar, SkinnedMesh
+from motions.humanoid import CANONICAL_BONES
+
+from .skeleton_fit import NAMES, PARENTS, FitSettings, RigError, SkeletonFit, fit_skeleton
+from .voxels import VoxelGrid, VoxelSettings, voxelize
+from .weights import WeightSettings, compute_weights, skeleton_bones
+
+_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
+
+
+def axis_vector(name: str) -> np.ndarray:
+    """'x', '-x', 'y', '-y', 'z', '-z' -> unit vector."""
+    key = name.strip().lower()
+    sign = -1.0 if key.startswith("-") else 1.0
+    key = key.lstrip("+-")
+    if key not in _AXES:
+        raise RigError(f"axis {name!r}: expected one of x, -x, y, -y, z, -z")
+    return sign * np.array(_AXES[key])
+
+
+def frame_rotation(up: str = "y", front: str = "z") -> np.ndarray:
+    """The rotation (3, 3) taking the mesh's frame (``up`` axis, facing ``front``) to
+    the avatar frame (+Y up, facing +Z, left = up x front on +X)."""
+    u, f = axis_vector(up), axis_vector(front)
+    if abs(u @ f) > 1e-9:
+        raise RigError(f"up {up!r} and front {front!r} must be different axes")
+    left = np.cross(u, f)
+    return np.stack([left, u, f])
+
+
+@dataclass(frozen=True)
+class RigSettings:
+    """Settings of :func:`rig_mesh`; every stage's own settings are nested.
+
+    up, front: the mesh's up axis and the direction the character faces
+        (x, -x, y, -y, z, -z); default +y up, facing +z.
+    trace_memory: measure each stage's peak Python/numpy allocation with tracemalloc
+        (slower; the process peak RSS is reported in any case).
+    """
+
+    up: str = "y"
+    front: str = "z"
+    voxels: VoxelSettings = field(default_factory=VoxelSettings)
+    fit: FitSettings = field(default_factory=FitSettings)
+    weights: WeightSettings = field(default_factory=WeightSettings)
+    trace_memory: bool = False
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class RigReport:
+    """What :func:`rig_mesh` found and what it cost.
+
+    joints: {joint: [x, y, z]} in the avatar frame (metres if the mesh is in metres).
+    confidence: the skeleton fit's confidence in [0, 1]; checks: its per-check scores.
+    timings: {stage: seconds} for load, voxelize, skeleton, weights, assemble, total.
+    peak_rss_mb: the process's peak resident memory so far (MiB).
+    stage_peak_mb: {stage: MiB} peak traced allocation per stage (trace_memory only).
+    """
+
+    joints: dict
+    confidence: float
+    checks: dict
+    timings: dict
+    peak_rss_mb: float
+    stage_peak_mb: dict
+    vertex_count: int
+    face_count: int
+    voxel_size: float
+    voxel_count: int
+    weights_method: str
+    rotation: list
+    landmarks: dict
+    settings: dict
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class _Input:
+    vertices: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    uv: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    base_color: tuple = (1.0, 1.0, 1.0, 1.0)
+    source: str = "arrays"
+
+
+def load_mesh(path) -> _Input:
+    """Read a triangle mesh (.obj, .ply, .stl, .off; .glb/.gltf rigged or not). A rigged
+    glTF is read with :func:`avatars.gltf.read` and only its rest-pose mesh is kept."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such mesh file")
+    suffix = path.suffix.lower()
+    if suffix in (".glb", ".gltf"):
+        import warnings
+
+        from avatars import gltf
+
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", gltf.GltfWarning)
+                avatar, _ = gltf.read(path)
+        except gltf.GltfError as exc:
+            if "no skinned mesh" not in str(exc):
+                raise
+        else:
+            return _from_skinned(avatar.mesh, path.name)
+    import trimesh
+
+    try:
+        loaded = trimesh.load(path, force="mesh", process=False)
+    except Exception as exc:  # trimesh raises many types for bad files
+        raise RigError(f"{path}: cannot read a triangle mesh ({exc})") from None
+    v = np.asarray(loaded.vertices, np.float64)
+    f = np.asarray(loaded.faces, np.int64)
+    if len(v) == 0 or len(f) == 0:
+        raise RigError(f"{path}: the file holds no triangles")
+    colors = uv = texture = None
+    visual = getattr(loaded, "visual", None)
+    if visual is not None and getattr(visual, "kind", None) == "vertex":
+        colors = np.asarray(visual.vertex_colors, np.uint8)
+    elif visual is not None and getattr(visual, "kind", None) == "texture" and visual.uv is not None:
+        uv = np.asarray(visual.uv, np.float64).copy()
+        uv[:, 1] = 1.0 - uv[:, 1]                  # OBJ/PLY origin bottom-left -> glTF top-left
+        image = getattr(getattr(visual, "material", None), "image", None)
+        if image is not None:
+            texture = np.asarray(image.convert("RGBA"), np.uint8)
+    return _Input(v, f, None, colors, uv, texture, source=path.name)
+
+
+def _from_skinned(mesh: SkinnedMesh, source: str) -> _Input:
+    return _Input(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int64), mesh.normals,
+                  mesh.colors, mesh.uv, mesh.texture, mesh.base_color, source)
+
+
+def _as_input(mesh, faces) -> _Input:
+    if isinstance(mesh, (str, Path)):
+        return load_mesh(mesh)
+    if isinstance(mesh, Avatar):
+        return _from_skinned(mesh.mesh, "avatar")
+    if isinstance(mesh, SkinnedMesh):
+        return _from_skinned(mesh, "skinned mesh")
+    if hasattr(mesh, "vertices") and hasattr(mesh, "faces") and faces is None:
+        return _Input(np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64),
+                      source=type(mesh).__name__)
+    if faces is None:
+        raise RigError("rig_mesh: give a mesh file, an Avatar/SkinnedMesh/Trimesh, or vertices and faces")
+    return _Input(np.asarray(mesh, np.float64), np.asarray(faces, np.int64))
+
+
+class _Stages:
+    """Wall time and (optionally) traced peak memory per stage."""
+
+    def __init__(self, trace: bool, progress=None):
+        self.trace = trace
+        self.progress = progress
+        self.timings: dict[str, float] = {}
+        self.peaks: dict[str, float] = {}
+        self._started = not tracemalloc.is_tracing() if trace else False
+        if self._started:
+            tracemalloc.start()
+
+    def run(self, name, fn, *args, **kw):
+        if self.trace:
+            tracemalloc.reset_peak()
+        t = time.perf_counter()
+        out = fn(*args, **kw)
+        self.timings[name] = time.perf_counter() - t
+        if self.trace:
+            self.peaks[name] = tracemalloc.get_traced_memory()[1] / 2 ** 20
+        if self.progress is not None:
+            self.progress(name, self.timings[name])
+        return out
+
+    def close(self):
+        if self._started:
+            tracemalloc.stop()
+
+
+def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: dict | None = None,
+             progress=None) -> tuple[Avatar, RigReport]:
+    """Rig a humanoid mesh.
+
+    mesh: a path (.obj, .ply, .glb, ...), an ``avatars.Avatar`` or ``SkinnedMesh``
+        (re-rigged from its mesh alone), a trimesh-like object, or (V, 3) vertices
+        with ``faces`` (F, 3).
+    meta: extra ``avatar.meta`` entries (subject id, ...); the rig's own summary goes
+        under ``meta["rig"]``.
+    progress: optional ``callback(stage, seconds)`` called as each stage (load,
+        voxelize, skeleton, weights, assemble) finishes, for a command line to show.
+    Returns ``(avatar, report)``. Raises :class:`RigError` (a ValueError) when the mesh
+    does not look like a standing humanoid (the message gives the confidence and the
+    failing checks), ``VoxelError``/``WeightError`` for unusable meshes.
+    """
+    t_total = time.perf_counter()
+    st = _Stages(settings.trace_memory, progress)
+    try:
+        src = st.run("load", _as_input, mesh, faces)
+        R = frame_rotation(settings.up, settings.front)
+        v = src.vertices @ R.T
+        f = src.faces
+        if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
+            raise RigError(f"faces: expected (F, 3) triangles, got shape {f.shape}")
+        if f.min() < 0 or f.max() >= len(v):
+            raise RigError(f"faces refer to vertices outside 0..{len(v) - 1}")
+        grid: VoxelGrid = st.run("voxelize", voxelize, v, f, settings.voxels)
+        fit: SkeletonFit = st.run("skeleton", fit_skeleton, grid, settings.fit)
+        bones = skeleton_bones(fit.positions, PARENTS, fit.end_points())
+        jt, wt, _ = st.run("weights", compute_weights, v, f, grid, bones, settings.weights)
+        avatar = st.run("assemble", _assemble, src, v, f, R, fit, jt, wt, settings, meta)
+    finally:
+        st.close()
+    st.timings["total"] = time.perf_counter() - t_total
+    report = RigReport(
+        joints=fit.as_dict(), confidence=fit.confidence, checks=dict(fit.checks),
+        timings=dict(st.timings), peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        stage_peak_mb=dict(st.peaks), vertex_count=int(len(v)), face_count=int(len(f)),
+        voxel_size=float(grid.size), voxel_count=grid.count, weights_method=settings.weights.method,
+        rotation=R.tolist(), landmarks=dict(fit.landmarks), settings=settings.to_json())
+    rig_meta = {"method": "depth-carved voxels, anatomical skeleton fit, "
+                          f"{settings.weights.method} weights",
+                "confidence": report.confidence, "timings_s": report.timings,
+                "voxel_size_m": report.voxel_size, "source": src.source,
+                "input_rotation": report.rotation}
+    avatar = avatar.with_meta(rig=rig_meta)
+    return avatar, report
+
+
+def _assemble(src: _Input, v, f, R, fit: SkeletonFit, jt, wt, settings, meta) -> Avatar:
+    skeleton = fit.skeleton()
+    if skeleton.names != tuple(b for b, _ in CANONICAL_BONES) or list(skeleton.parents) != list(PARENTS):
+        raise AssertionError("the fitted skeleton lost the canonical topology")
+    inverse_bind = np.linalg.inv(skeleton.rest_global)
+    normals = None if src.normals is None else np.asarray(src.normals, np.float64) @ R.T
+    mesh = SkinnedMesh(v.astype(np.float32), f, jt, wt, inverse_bind, normals=normals,
+                       colors=src.colors, uv=src.uv, texture=src.texture, base_color=src.base_color)
+    return Avatar(mesh, skeleton, dict(meta or {}))
+
+
+__all__ = ["NAMES", "RigReport", "RigSettings", "axis_vector", "frame_rotation", "load_mesh",
+           "rig_mesh"]

@@ -1,0 +1,628 @@
+"""Fitting the canonical humanoid skeleton to a voxel volume, anatomically guided.
+
+The volume is in the canonical frame (+Y up, facing +Z, the character's left on +X).
+Instead of Pinocchio's discrete embedding of a template into a medial sphere graph,
+the fit finds body landmarks in the volume and places each joint from the local shape
+of the limb it belongs to:
+
+1. **Legs and crotch.** The two feet are the two components of the lowest slab; the
+   crotch is the lowest height at which the volume below it joins them (a bisection
+   over 3-D connected components), raised to where the midline first cuts deep into
+   the pelvis when the thighs touch below it. Each leg's centre line is the centroid
+   of its horizontal cross-sections: the ankle and knee sit on it at anatomical
+   heights, the hip joint at the thigh's centroid just below the crotch.
+2. **Arms.** Fingertips are the points of the upper body farthest from the chest along
+   the volume (geodesic distance, Dijkstra on the 26-connected voxel graph). From each
+   fingertip, level sets of the geodesic distance cut the arm into cross-sections
+   perpendicular to it whatever the pose (T, A, arms down): their centroids are the
+   arm's medial curve and their sizes its cross-section profile. The wrist is where
+   the profile narrows from palm to wrist, the arm meets the torso where the profile
+   doubles within 4 % of the height, the elbow is the bend of the medial curve
+   (continuous two-segment fit) averaged with the anatomical ratio, or the ratio alone
+   for a straight arm; the shoulder lies on the upper arm's axis at the junction.
+3. **Neck and head.** Horizontal cross-sections of the head-neck column give the chin
+   (where the face's front edge recedes most), the narrowest neck and the shoulder
+   line; the head joint sits a fixed share of the head's height above the chin.
+4. **Spine** joints divide the torso's centre line between hips and neck.
+
+Each step scores how much it trusts what it found; the fit's confidence is the
+smallest score, and :class:`RigError` is raised below ``FitSettings.min_confidence``
+(a chair, a mesh lying down, a lone limb) with the failing checks in its message.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from motions import Skeleton
+from motions.humanoid import CANONICAL_BONES
+
+from .voxelgraph import VoxelGraph
+from .voxels import VoxelGrid
+
+NAMES: tuple[str, ...] = tuple(b for b, _ in CANONICAL_BONES)
+INDEX = {n: i for i, n in enumerate(NAMES)}
+PARENTS = np.array([-1 if p is None else INDEX[p] for _, p in CANONICAL_BONES], np.int64)
+
+
+class RigError(ValueError):
+    """The mesh cannot be rigged as a humanoid with enough confidence.
+
+    confidence: the fit's confidence in [0, 1] (0 when no fit was possible);
+    checks: {check name: score in [0, 1]}.
+    """
+
+    def __init__(self, message: str, confidence: float = 0.0, checks: dict | None = None):
+        super().__init__(message)
+        self.confidence = float(confidence)
+        self.checks = dict(checks or {})
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """Settings of :func:`fit_skeleton`. Lengths are fractions of the body height H.
+
+    The proportions start from anatomical tables (Winter's segment lengths, the
+    canonical humanoid) and were adjusted on the MakeHuman base body and its four
+    bodies.json variants (the joint cubes), the only anatomical ground truth here;
+    they are a prior for the placement along each limb, the limb's own medial curve
+    decides the rest.
+
+    min_confidence: below this the fit raises :class:`RigError`.
+    ankle_height: ankle joint above the sole (Winter: malleolus 0.039 H).
+    knee_height, knee_ratio, knee_blend: the knee is ``knee_blend`` of the way from
+        "``knee_height`` above the sole" to "``knee_ratio`` of the way from ankle to
+        hip joint" (thigh and shank are about equally long).
+    hip_above_crotch: hip joint centres above the crotch.
+    hip_depth_fraction: hip joint depth, as a fraction of the pelvis section from
+        back to front at the hip height.
+    pelvis_above_hips: the hips (pelvis) joint above the hip joint centres.
+    elbow_ratio: elbow position from the shoulder towards the wrist along the arm.
+    elbow_blend: weight of the medial curve's bend against the ratio for a bent arm.
+    elbow_min_bend: degrees of bend below which an arm counts as straight.
+    shoulder_beyond_junction: the shoulder joint lies on the upper arm's axis this far
+        past the point where the arm's cross-sections meet the torso.
+    head_fraction: head joint (skull base) between the chin and the top of the head.
+    head_depth_fraction: its depth, as a fraction of the head section back to front.
+    neck_below_chin: neck joint (base of the neck) below the chin.
+    spine_fractions: spine, chest, upperChest between hips and neck.
+    """
+
+    min_confidence: float = 0.5
+    ankle_height: float = 0.042
+    knee_height: float = 0.283
+    knee_ratio: float = 0.50
+    knee_blend: float = 0.5
+    hip_above_crotch: float = 0.045
+    pelvis_above_hips: float = 0.006
+    hip_depth_fraction: float = 0.44
+    elbow_ratio: float = 0.48
+    elbow_blend: float = 0.5
+    elbow_min_bend: float = 20.0
+    shoulder_beyond_junction: float = 0.008
+    head_fraction: float = 0.352
+    head_depth_fraction: float = 0.32
+    neck_below_chin: float = 0.017
+    spine_fractions: tuple[float, float, float] = (0.09, 0.40, 0.70)
+
+
+@dataclass(frozen=True, eq=False)
+class SkeletonFit:
+    """The fitted joints (canonical frame) and how much the fit trusts them.
+
+    positions: (J, 3) metres, in the order of ``motions.humanoid.CANONICAL_BONES``.
+    confidence: the smallest check score, in [0, 1].
+    checks: {check: score}; landmarks: {name: (3,) list} of what was found on the way.
+    """
+
+    positions: np.ndarray
+    confidence: float
+    checks: dict
+    landmarks: dict = field(default_factory=dict)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return NAMES
+
+    @property
+    def parents(self) -> np.ndarray:
+        return PARENTS
+
+    def joint(self, name: str) -> np.ndarray:
+        return self.positions[INDEX[name]]
+
+    def as_dict(self) -> dict[str, list[float]]:
+        return {n: [float(c) for c in p] for n, p in zip(NAMES, self.positions)}
+
+    def end_points(self) -> dict[int, list[np.ndarray]]:
+        """Points the end joints reach to (for skinning): the head to the top of the head
+        and the jaw, the hands to the fingertips, the toes to the toe tips."""
+        m = self.landmarks
+        out = {INDEX["head"]: [np.asarray(m["head_top"]), np.asarray(m["jaw"])]}
+        for side in ("left", "right"):
+            out[INDEX[f"{side}Hand"]] = [np.asarray(m[f"{side}_fingertip"])]
+            out[INDEX[f"{side}Toes"]] = [np.asarray(m[f"{side}_toe_tip"])]
+        return out
+
+    def skeleton(self) -> Skeleton:
+        """The canonical topology with identity rest rotations at these positions."""
+        return Skeleton.from_positions(NAMES, PARENTS, self.positions)
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _score(value: float, good: float, bad: float) -> float:
+    """1 at ``good``, 0 at ``bad``, linear between (either direction)."""
+    if good == bad:
+        return float(value == good)
+    t = (value - bad) / (good - bad)
+    return float(np.clip(t, 0.0, 1.0))
+
+
+def _axes(grid: VoxelGrid):
+    h = grid.size
+    return [grid.origin[k] + (np.arange(grid.shape[k]) + 0.5) * h for k in range(3)]
+
+
+def _line_fit(t: np.ndarray, pts: np.ndarray, w: np.ndarray | None = None):
+    """Least-squares line p(t) = a + b t through points (N, k) at parameters t (N,)."""
+    w = np.ones_like(t) if w is None else w
+    A = np.stack([np.ones_like(t), t], 1) * np.sqrt(w)[:, None]
+    coef, *_ = np.linalg.lstsq(A, pts * np.sqrt(w)[:, None], rcond=None)
+    return coef[0], coef[1]
+
+
+def _kink_fit(t: np.ndarray, pts: np.ndarray, margin: int = 3):
+    """Best continuous two-segment polyline through points (N, 3) ordered by t
+    (least squares over every candidate break). Returns (break parameter, break point,
+    angle between the segments in degrees, mean squared residual) or None."""
+    best = None
+    ones = np.ones_like(t)
+    for k in range(margin, len(t) - margin):
+        tk = t[k]
+        A = np.stack([ones, t - tk, np.maximum(t - tk, 0.0)], 1)
+        coef, *_ = np.linalg.lstsq(A, pts, rcond=None)
+        r = float(((A @ coef - pts) ** 2).sum()) / len(t)
+        if best is None or r < best[0]:
+            best = (r, float(tk), coef)
+    if best is None:
+        return None
+    r, tk, coef = best
+    d1, d2 = coef[1], coef[1] + coef[2]
+    c = float(d1 @ d2 / (np.linalg.norm(d1) * np.linalg.norm(d2) + 1e-12))
+    return tk, coef[0], float(np.degrees(np.arccos(np.clip(c, -1, 1)))), r
+
+
+def _interp_rows(t: np.ndarray, tq: float, rows: np.ndarray) -> np.ndarray:
+    return np.array([np.interp(tq, t, rows[:, k]) for k in range(rows.shape[1])])
+
+
+# --------------------------------------------------------------------------- legs
+
+
+@dataclass
+class _Legs:
+    crotch: float
+    masks: tuple[np.ndarray, np.ndarray]       # left, right (grid-shaped bool)
+    x_mid: float                               # the midline between the feet
+
+
+def _lowest_join(solid: np.ndarray, seed_a, seed_b, lo: int, hi: int):
+    """Smallest slice count j in (lo, hi] such that the volume below slice j joins the two
+    seeds (bisection over 3-D connected components); None when not even hi joins them.
+    Also returns the labels of the volume below j - 1 (seeds still apart)."""
+    def labels(jc: int):
+        lab, _ = ndimage.label(solid[:, :jc, :])
+        return lab
+
+    def joined(jc: int) -> bool:
+        lab = labels(jc)
+        return lab[seed_a] != 0 and lab[seed_a] == lab[seed_b]
+
+    if not joined(hi):
+        return None, None
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if joined(mid):
+            hi = mid
+        else:
+            lo = mid
+    return hi, labels(lo)
+
+
+def _find_legs(grid: VoxelGrid, floor: float, H: float, checks: dict) -> _Legs:
+    xs, ys, zs = _axes(grid)
+    h = grid.size
+    solid = grid.solid
+    slab = int(np.searchsorted(ys, floor + 0.06 * H))
+    lab, n = ndimage.label(solid[:, :slab, :])
+    sizes = np.bincount(lab.ravel(), minlength=n + 1)[1:]
+    order = np.argsort(-sizes)
+    total = sizes.sum()
+    big = sizes[order] >= 0.1 * total
+    n_big = int(big.sum())
+    checks["two_feet"] = 1.0 if n_big == 2 else (0.3 if n_big > 2 else 0.0)
+    if n_big < 2:
+        raise RigError(f"no pair of feet: the lowest {0.06 * H:.2f} m of the volume is "
+                       f"{n_big} piece(s), a standing humanoid shows two", 0.0, checks)
+    feet = [lab == order[0] + 1, lab == order[1] + 1]
+    if xs[np.nonzero(feet[0])[0]].mean() < xs[np.nonzero(feet[1])[0]].mean():
+        feet = feet[::-1]                                   # left (+x) first
+    seeds = [tuple(np.argwhere(f)[0]) for f in feet]
+    j_top = int(np.searchsorted(ys, floor + 0.85 * H))
+    j0, lab0 = _lowest_join(solid, seeds[0], seeds[1], slab, j_top)
+    if j0 is None:
+        raise RigError("the two feet do not join below 85 % of the height: not one body", 0.0, checks)
+    crotch = float(ys[j0 - 1] + h / 2)
+    # Thighs pressed together (closer than a voxel) join below the real crotch. There
+    # the midline cuts only a thin contact band of the section, at and above the
+    # crotch it cuts through the pelvis: take the crotch where the midline's depth
+    # reaches 0.4 of the section's depth for good.
+    x_mid = 0.5 * (xs[np.nonzero(feet[0])[0]].mean() + xs[np.nonzero(feet[1])[0]].mean())
+    im = int(np.argmin(np.abs(xs - x_mid)))
+    mid_depth = solid[im, :j_top, :].sum(axis=1)
+    near_mid = np.abs(xs - x_mid) < 0.12 * H
+    full_depth = solid[near_mid, :j_top, :].any(axis=0).sum(axis=1)
+    deep = mid_depth >= 0.4 * np.maximum(full_depth, 1)
+    run = max(2, int(round(0.03 * H / h)))
+    starts = [j for j in range(slab, j_top - run) if deep[j:j + run].all()]
+    bridged = False
+    if starts:
+        c_mid = float(ys[starts[0]] - h / 2)
+        bridged = c_mid > crotch + 0.01 * H
+        crotch = max(crotch, c_mid)
+    checks["legs_apart"] = 0.8 if bridged else 1.0
+    jc = int(np.searchsorted(ys, crotch))
+    lab_c, _ = ndimage.label(solid[:, :jc, :])
+    ids = {int(lab_c[s_]) for s_ in seeds} - {0}
+    legs = np.zeros_like(solid)
+    legs[:, :jc, :] = np.isin(lab_c, list(ids))
+    side = (xs > x_mid)[:, None, None]
+    left = legs & side
+    right = legs & ~side
+    rel = (crotch - floor) / H
+    checks["crotch_height"] = min(_score(rel, 0.40, 0.25), _score(rel, 0.52, 0.65))
+    nl, nr = left.sum(), right.sum()
+    checks["leg_symmetry"] = _score(min(nl, nr) / max(nl, nr), 0.8, 0.5)
+    return _Legs(crotch, (left, right), x_mid)
+
+
+def _leg_profile(mask: np.ndarray, xs, zs):
+    cnt = mask.sum(axis=(0, 2)).astype(np.float64)
+    cx = np.einsum("ijk,i->j", mask, xs) / np.maximum(cnt, 1)
+    cz = np.einsum("ijk,k->j", mask, zs) / np.maximum(cnt, 1)
+    return cnt, cx, cz
+
+
+def _fit_leg(grid, mask, floor, H, crotch, s: FitSettings, side: str, out: dict, marks: dict):
+    xs, ys, zs = _axes(grid)
+    cnt, cx, cz = _leg_profile(mask, xs, zs)
+    have = cnt > 0
+    y = ys[have]
+    c = np.stack([cx[have], cz[have]], 1)
+    # Shank line (above the foot) and thigh line (below the crotch).
+    ya = floor + s.ankle_height * H
+    sel = (y > floor + 0.06 * H) & (y < floor + 0.12 * H)
+    a0, a1 = _line_fit(y[sel], c[sel])
+    ankle_xz = a0 + a1 * ya
+    yh = crotch + s.hip_above_crotch * H
+    # Hip joint: x of the thigh just below the crotch, z a fixed fraction into the
+    # depth of the pelvis section at the hip height (the thigh's own centroid lies
+    # in front of the joint, the buttocks behind it).
+    sel = (y > crotch - 0.05 * H) & (y < crotch - 0.005)
+    hip_x = float(np.average(c[sel, 0], weights=cnt[have][sel]))
+    jh = int(np.clip(np.searchsorted(ys, yh), 0, len(ys) - 1))
+    prof = grid.solid[:, jh, :] & (np.abs(xs - hip_x) < 0.12 * H)[:, None]
+    kk = np.flatnonzero(prof.any(axis=0))
+    z0, z1 = zs[kk[0]] - grid.size / 2, zs[kk[-1]] + grid.size / 2
+    hip_xz = np.array([hip_x, z0 + s.hip_depth_fraction * (z1 - z0)])
+    yk_ratio = ya + s.knee_ratio * (yh - ya)
+    yk_height = floor + s.knee_height * H
+    yk = s.knee_blend * yk_ratio + (1 - s.knee_blend) * yk_height
+    knee_xz = _interp_rows(y, yk, ndimage.uniform_filter1d(c, 3, axis=0))
+    out[f"{side}Foot"] = np.array([ankle_xz[0], ya, ankle_xz[1]])
+    out[f"{side}LowerLeg"] = np.array([knee_xz[0], yk, knee_xz[1]])
+    out[f"{side}UpperLeg"] = np.array([hip_xz[0], yh, hip_xz[1]])
+    # Toes: the ball of the foot, most of the way from the ankle to the toe tip.
+    foot = mask & (ys[None, :, None] < floor + 0.03 * H)
+    idx = np.argwhere(foot)
+    zf = zs[idx[:, 2]]
+    front = idx[zf >= zf.max() - 0.01 * H]          # the toes' front, not one voxel of it
+    tip_p = grid.centres(front).mean(axis=0)
+    t = np.array([ankle_xz[0], ya, ankle_xz[1]])
+    toes = t + 0.68 * (tip_p - t)
+    toes[1] = floor + 0.3 * (ya - floor)
+    out[f"{side}Toes"] = toes
+    marks[f"{side}_toe_tip"] = tip_p
+
+
+# --------------------------------------------------------------------------- arms
+
+
+def _arm_bands(g: VoxelGraph, tip: int, bw: float, max_d: float):
+    d = g.geodesic(tip, limit=max_d)
+    ok = np.isfinite(d)
+    band = np.floor(d[ok] / bw).astype(np.int64)
+    nb = int(band.max()) + 1
+    P = g.points[ok]
+    cnt = np.bincount(band, minlength=nb).astype(np.float64)
+    cen = np.stack([np.bincount(band, P[:, k], nb) for k in range(3)], 1) / np.maximum(cnt, 1)[:, None]
+    return cnt, cen
+
+
+def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: dict, marks: dict,
+             checks: dict, h: float):
+    bw = h
+    cnt, cen = _arm_bands(g, tip, bw, 0.75 * H)
+    t = (np.arange(len(cnt)) + 0.5) * bw           # geodesic distance of each band
+    nb = len(cnt)
+    valid = cnt > 0
+
+    def band(dist):
+        return int(np.clip(round(dist / bw), 0, nb - 1))
+
+    # Wrist: where the cross-section narrows from the palm to the wrist.
+    b_palm0, b_palm1 = band(0.03 * H), band(0.12 * H)
+    palm = b_palm0 + int(np.argmax(cnt[b_palm0:b_palm1 + 1]))
+    b_w1 = band(0.17 * H)
+    seg = cnt[palm:b_w1 + 1]
+    cmin = seg.min()
+    thresh = cmin + 0.1 * (cnt[palm] - cmin)
+    wrist_b = palm + int(np.argmax(seg <= thresh))
+    wrist_t = t[wrist_b] + 0.003 * H
+    # Junction with the torso: the profile jumps above the arm's own cross-section.
+    # The arm itself thickens slowly towards the shoulder; at the junction the level
+    # sets start to cut the torso and their size doubles within 0.04 H.
+    start = band(0.22 * H)
+    lag = max(3, int(round(0.04 * H / bw)))
+    junction_b = None
+    for b in range(max(start, lag), nb - 2):
+        if all(cnt[b + q] > 2.0 * cnt[b + q - lag] for q in range(3)):
+            junction_b = b
+            break
+    checks[f"{side}_arm_junction"] = 1.0 if junction_b is not None else 0.0
+    if junction_b is None:
+        junction_b = band(0.40 * H)
+    arm_len = t[junction_b]
+    checks[f"{side}_arm_length"] = min(_score(arm_len / H, 0.30, 0.18), _score(arm_len / H, 0.45, 0.6))
+    smooth = ndimage.uniform_filter1d(cen, 3, axis=0)
+    wrist = _interp_rows(t[valid], wrist_t, smooth[valid])
+    # Elbow: the bend of the medial curve between wrist and junction.
+    lo, hi = wrist_b + 2, junction_b - 2
+    idx = np.arange(lo, hi + 1)
+    idx = idx[valid[idx]]
+    kink = _kink_fit(t[idx], cen[idx], margin=max(3, len(idx) // 6)) if len(idx) >= 10 else None
+    # The anatomical ratio along the curve between shoulder and wrist; where the arm
+    # is bent, the average of the bend and the ratio (two independent estimates: the
+    # bend of the centroid curve is pulled by muscle bulk).
+    sh_t = t[junction_b] + s.shoulder_beyond_junction * H
+    ratio_t = sh_t - s.elbow_ratio * (sh_t - wrist_t)
+    by_ratio = _interp_rows(t[valid], ratio_t, smooth[valid])
+    angle = kink[2] if kink is not None else 0.0
+    if kink is not None and angle >= s.elbow_min_bend:
+        w = s.elbow_blend
+        elbow = w * kink[1] + (1 - w) * by_ratio
+        eb = band(w * kink[0] + (1 - w) * ratio_t)
+    else:
+        elbow = by_ratio
+        eb = band(ratio_t)
+    ua = np.arange(eb + 2, junction_b)
+    ua = ua[valid[ua]]
+    if len(ua) < 3:
+        ua = np.arange(max(eb - 1, 0), junction_b + 1)
+    a0, a1 = _line_fit(t[ua], cen[ua])
+    shoulder = a0 + a1 * (t[junction_b] + s.shoulder_beyond_junction * H)
+    # Depth from the upper arm's own sections (the line's slope in z is unreliable
+    # where a muscular arm blends into the torso).
+    shoulder[2] = float(np.median(cen[ua, 2]))
+    out[f"{side}Hand"] = wrist
+    out[f"{side}LowerArm"] = elbow
+    out[f"{side}UpperArm"] = shoulder
+    marks[f"{side}_fingertip"] = g.points[tip]
+    marks[f"{side}_arm_junction"] = cen[junction_b]
+    marks[f"{side}_elbow_bend_deg"] = float(angle)
+    marks[f"{side}_bands"] = [int(wrist_b), int(eb), int(junction_b), int(palm)]
+
+
+# --------------------------------------------------------------------------- head, neck, spine
+
+
+def _central_sections(grid: VoxelGrid, mask: np.ndarray, j_lo: int, j_hi: int, x_mid: float,
+                      z_mid: float):
+    """Per horizontal slice j in [j_lo, j_hi): the 2-D component nearest (x_mid, z_mid).
+    Rows (j, area in cells, x extent, z min, z max, centroid x, centroid z); empty
+    slices have area 0 and NaN elsewhere. One labelling for all slices (a structure
+    that connects only within a slice)."""
+    xs, ys, zs = _axes(grid)
+    j_lo, j_hi = max(j_lo, 0), min(j_hi, grid.shape[1])
+    sub = mask[:, j_lo:j_hi, :]
+    structure = np.zeros((3, 3, 3), bool)
+    structure[:, 1, :] = ndimage.generate_binary_structure(2, 1)
+    lab, n = ndimage.label(sub, structure)
+    rows = np.full((j_hi - j_lo, 7), np.nan)
+    rows[:, 0] = np.arange(j_lo, j_hi)
+    rows[:, 1] = 0
+    if n == 0:
+        return rows
+    ii, jj, kk = np.nonzero(lab)
+    ll = lab[ii, jj, kk]
+    d = (xs[ii] - x_mid) ** 2 + (zs[kk] - z_mid) ** 2
+    # Per slice, the label of its voxel nearest the reference point.
+    order = np.lexsort((d, jj))
+    first = order[np.r_[True, np.diff(jj[order]) != 0]]
+    chosen = np.zeros(n + 1, bool)
+    chosen[ll[first]] = True
+    m = chosen[ll]
+    ii, jj, kk = ii[m], jj[m], kk[m]
+    cnt = np.bincount(jj, minlength=j_hi - j_lo).astype(np.float64)
+    have = cnt > 0
+    rows[:, 1] = cnt
+    x, z = xs[ii], zs[kk]
+    big = np.full(j_hi - j_lo, np.inf)
+    xmin = big.copy()
+    np.minimum.at(xmin, jj, x)
+    xmax = -big
+    np.maximum.at(xmax, jj, x)
+    zmin = big.copy()
+    np.minimum.at(zmin, jj, z)
+    zmax = -big
+    np.maximum.at(zmax, jj, z)
+    rows[have, 2] = (xmax - xmin)[have] + grid.size
+    rows[have, 3] = zmin[have]
+    rows[have, 4] = zmax[have]
+    rows[have, 5] = (np.bincount(jj, x, j_hi - j_lo) / np.maximum(cnt, 1))[have]
+    rows[have, 6] = (np.bincount(jj, z, j_hi - j_lo) / np.maximum(cnt, 1))[have]
+    return rows
+
+
+def _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s: FitSettings, out, marks, checks):
+    xs, ys, zs = _axes(grid)
+    h = grid.size
+    j_lo = int(np.searchsorted(ys, shoulder_y - 0.05 * H))
+    j_hi = int(np.searchsorted(ys, top)) + 1
+    sec = _central_sections(grid, upper, j_lo, j_hi, x_mid, z_mid)
+    y = ys[sec[:, 0].astype(int)]
+    area, width, zmin, zmax, cz = sec[:, 1], sec[:, 2], sec[:, 3], sec[:, 4], sec[:, 6]
+    ok = area > 0
+    # Chin: where the front edge of the head's section recedes most, going down.
+    head_sel = np.flatnonzero(ok & (y > max(shoulder_y, top - 0.25 * H)) & (y < top - 0.07 * H))
+    if len(head_sel) < 4:
+        raise RigError("no head found above the shoulders", 0.0, checks)
+    k = int(np.argmax(np.diff(zmax[head_sel])))
+    chin = 0.5 * (y[head_sel[k]] + y[head_sel[k + 1]])
+    head_h = top - chin
+    checks["head_size"] = min(_score(head_h / H, 0.11, 0.06), _score(head_h / H, 0.2, 0.3))
+    # Narrowest neck between the shoulder joints and the chin.
+    sel = np.flatnonzero(ok & (y > shoulder_y) & (y < chin))
+    if len(sel) == 0:
+        raise RigError("no neck found between the shoulders and the chin", 0.0, checks)
+    amin = area[sel].min()
+    k_neck = int(np.round(np.median(sel[area[sel] <= amin * 1.06])))
+    neck_min_y = y[k_neck]
+    # Neck base: below the chin; where a shoulder line (the section widening to 2.5
+    # neck widths) is found, halfway between it and the narrowest neck as well.
+    estimates = [chin - s.neck_below_chin * H]
+    below = np.flatnonzero(ok & (y < neck_min_y) & (width > 2.5 * width[k_neck]))
+    if len(below):
+        shoulder_top = y[below.max()] + h / 2
+        if shoulder_top > shoulder_y - 0.02 * H:
+            estimates.append(0.5 * (neck_min_y + shoulder_top))
+        marks["shoulder_line"] = [x_mid, shoulder_top, z_mid]
+    neck_y = float(np.mean(estimates))
+    head_y = chin + s.head_fraction * head_h
+    cz_f = np.nan_to_num(cz, nan=z_mid)
+    # Neck depth: between the section's centroid (pulled back by a heavy trapezius)
+    # and a fixed depth behind its front edge (the throat).
+    zmax_f = np.nan_to_num(zmax, nan=z_mid)
+    neck_z = 0.5 * (np.interp(neck_y, y, cz_f) - 0.006 * H) + 0.5 * (np.interp(neck_y, y, zmax_f) - 0.035 * H)
+    kh = int(np.argmin(np.abs(y - head_y)))
+    head_z = zmin[kh] + s.head_depth_fraction * (zmax[kh] - zmin[kh])
+    out["neck"] = np.array([x_mid, neck_y, neck_z])
+    out["head"] = np.array([x_mid, head_y, head_z])
+    kj = int(np.argmin(np.abs(y - (chin + 0.015 * H))))
+    jaw = [x_mid, y[kj], zmin[kj] + 0.75 * (zmax[kj] - zmin[kj])]
+    marks.update(chin=[x_mid, chin, z_mid], neck_min=[x_mid, neck_min_y, cz[k_neck]], jaw=jaw,
+                 head_top=[x_mid, top, head_z])
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+def fit_skeleton(grid: VoxelGrid, settings: FitSettings = FitSettings()) -> SkeletonFit:
+    """Fit the canonical humanoid to ``grid`` (canonical frame); see the module docstring."""
+    s = settings
+    solid = grid.solid
+    xs, ys, zs = _axes(grid)
+    h = grid.size
+    occupied = np.flatnonzero(solid.any(axis=(0, 2)))
+    if len(occupied) < 16:
+        raise RigError(f"the volume is only {len(occupied)} voxels tall: too coarse to fit a skeleton")
+    floor = ys[occupied[0]] - h / 2
+    top = ys[occupied[-1]] + h / 2
+    H = top - floor
+    checks: dict[str, float] = {}
+    marks: dict = {"floor": float(floor), "top": float(top), "height": float(H)}
+    out: dict[str, np.ndarray] = {}
+
+    legs = _find_legs(grid, floor, H, checks)
+    crotch = legs.crotch
+    marks["crotch"] = crotch
+    for side, mask in zip(("left", "right"), legs.masks):
+        _fit_leg(grid, mask, floor, H, crotch, s, side, out, marks)
+    ul, ur = out["leftUpperLeg"], out["rightUpperLeg"]
+    x_mid = 0.5 * (ul[0] + ur[0])
+    hips = 0.5 * (ul + ur)
+    hips[1] += s.pelvis_above_hips * H
+    hips[2] += 0.005 * H
+    out["hips"] = hips
+
+    # Upper body: everything but the legs below the crotch.
+    upper = solid & ~legs.masks[0] & ~legs.masks[1]
+    lab, n = ndimage.label(upper)
+    if n > 1:
+        sizes = np.bincount(lab.ravel())
+        sizes[0] = 0
+        upper = lab == int(np.argmax(sizes))
+    g = VoxelGraph(upper, grid.origin, h)
+    # Chest root: the deepest voxel of the midline at 0.3 H above the crotch.
+    yr = crotch + 0.3 * H
+    near = np.flatnonzero((np.abs(g.points[:, 1] - yr) < 2 * h) & (np.abs(g.points[:, 0] - x_mid) < 0.05 * H))
+    if len(near) == 0:
+        raise RigError("no torso above the crotch", 0.0, checks)
+    centre = g.points[near].mean(axis=0)
+    root = int(near[np.argmin(np.linalg.norm(g.points[near] - centre, axis=1))])
+    z_mid = float(g.points[root, 2])
+    d0 = g.geodesic(root)
+    lateral = np.abs(g.points[:, 0] - x_mid) > 0.08 * H
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        cand = np.flatnonzero(lateral & (np.sign(g.points[:, 0] - x_mid) == sign) & np.isfinite(d0))
+        if len(cand) == 0:
+            raise RigError(f"no {side} arm: nothing lateral of the torso on the {side}", 0.0, checks)
+        tip = int(cand[np.argmax(d0[cand])])
+        _fit_arm(g, tip, H, s, side, out, marks, checks, h)
+    shoulder_y = 0.5 * (out["leftUpperArm"][1] + out["rightUpperArm"][1])
+    _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s, out, marks, checks)
+
+    # Spine: fractions of the way from hips to neck, on the torso's centre line.
+    neck = out["neck"]
+    j0 = int(np.searchsorted(ys, hips[1]))
+    j1 = int(np.searchsorted(ys, neck[1]))
+    sec = _central_sections(grid, upper | legs.masks[0] | legs.masks[1], j0, j1 + 1, x_mid, z_mid)
+    sy = ys[sec[:, 0].astype(int)]
+    szc = np.nan_to_num(sec[:, 6], nan=z_mid)
+    for name, f in zip(("spine", "chest", "upperChest"), s.spine_fractions):
+        yq = hips[1] + f * (neck[1] - hips[1])
+        zq = np.interp(yq, sy, szc)
+        out[name] = np.array([x_mid, yq, zq])
+    # Shoulders (clavicles): a fifth of the way from the neck base to the shoulder joint.
+    for side in ("left", "right"):
+        sh = out[f"{side}UpperArm"]
+        base = np.array([x_mid, sh[1], out["upperChest"][2]])
+        out[f"{side}Shoulder"] = base + 0.2 * (sh - base)
+
+    # Plausibility of the whole: symmetry of mirrored joints, order along the body.
+    asym = []
+    for n_ in NAMES:
+        if n_.startswith("left"):
+            p, q = out[n_], out["right" + n_[4:]]
+            asym.append(np.linalg.norm([p[0] - x_mid + (q[0] - x_mid), p[1] - q[1], p[2] - q[2]]))
+    checks["symmetry"] = _score(max(asym) / H, 0.05, 0.15)
+    order_ok = (out["head"][1] > out["neck"][1] > out["leftUpperArm"][1] - 0.05 * H
+                and out["hips"][1] > out["leftLowerLeg"][1] > out["leftFoot"][1])
+    checks["joint_order"] = 1.0 if order_ok else 0.0
+
+    positions = np.stack([out[n_] for n_ in NAMES])
+    confidence = float(min(checks.values()))
+    fit = SkeletonFit(positions, confidence, checks,
+                      {k: (np.asarray(v).tolist() if not np.isscalar(v) else float(v))
+                       for k, v in marks.items()})
+    if confidence < s.min_confidence:
+        worst = sorted(checks.items(), key=lambda kv: kv[1])[:3]
+        raise RigError(f"the mesh does not look like a standing humanoid (confidence "
+                       f"{confidence:.2f} < {s.min_confidence:.2f}; weakest checks: "
+                       + ", ".join(f"{k} {v:.2f}" for k, v in worst) + ")", confidence, checks)
+    return fit

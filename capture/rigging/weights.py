@@ -1,0 +1,385 @@
+"""Skinning weights on the original mesh: bone heat and geodesic voxel binding.
+
+Bones. Every joint of the fitted skeleton owns one or more segments: one to each of
+its children, and for the end joints (head, hands, toes) one to the landmark they
+point at (top of the head, fingertip, toe tip). A vertex weighted to a joint moves
+with that joint's transform.
+
+Bone heat (Baran & Popovic 2007). For each joint i solve
+``(K + M H) w_i = M H p_i`` with ``K = -L`` the cotangent Laplacian (stiffness
+matrix), ``M`` the lumped vertex areas (so the system is the area-weighted
+``(-Delta + H) w = H p``), ``H = c / d^2`` with ``d`` the distance from the vertex to
+its nearest *visible* bone (the segment from the vertex to the bone stays inside the
+voxel volume) and ``p_i`` marking the vertices whose nearest visible bone is ``i``.
+One sparse factorisation, one back-substitution per joint (all joints at once as a
+matrix right-hand side). The factorisation's fill-in grows faster than the vertex
+count (Pinocchio spends 95 of its 106 s there at 334K vertices), so above
+``max_solve_vertices`` the system is solved on a clustered copy of the mesh and the
+weights are carried back to every vertex by inverse-distance interpolation from the
+nearest coarse vertices of the same surface region.
+
+Geodesic voxel binding (Dionne & de Lasa 2013). Geodesic distances through the
+voxel volume (Dijkstra on the 26-connected voxel graph) from the voxels each joint's
+segments pass through; weight ``1 / ((1 - a) d + a d^2)^2`` with ``d`` in voxels and
+falloff ``a`` (default 0.2); each vertex reads the distances of its voxel (the
+nearest inside voxel for vertices outside the volume, so disconnected pieces such as
+buttons, hair or a prop are weighted from the volume too).
+
+Both keep the 4 largest influences per vertex, renormalised
+(:func:`avatars.mesh.normalize_weights`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage, sparse
+from scipy.sparse import linalg as sla
+from scipy.spatial import cKDTree
+
+from avatars.mesh import INFLUENCES, normalize_weights
+
+from .voxelgraph import VoxelGraph
+from .voxels import VoxelGrid
+
+
+class WeightError(ValueError):
+    """Skinning weights cannot be computed (bad mesh, no bones)."""
+
+
+@dataclass(frozen=True)
+class WeightSettings:
+    """Settings of :func:`compute_weights`.
+
+    method: "heat" (bone heat, default) or "geodesic" (voxel geodesic binding).
+    heat_c: the constant c of H = c / d^2. Pinocchio uses 1; the heat then spreads
+        over about the distance to the bone, and the neck's heat reaches most of the
+        head (MakeHuman's own weights: influence sets matched at 67 % precision). 8
+        shortens the spread by sqrt(8) (89 % precision, 90 % recall) and still blends
+        smoothly across every joint.
+    max_solve_vertices: above this the heat system is solved on a clustered mesh of
+        about this many vertices and interpolated back.
+    falloff: geodesic binding's alpha.
+    geodesic_limit: geodesic distances are followed up to this fraction of the body
+        height (beyond it a bone's weight is negligible next to a nearer bone's).
+    min_weight: influences below this share of a vertex's total are dropped before
+        renormalising (the 4 largest are kept in any case).
+    """
+
+    method: str = "heat"
+    heat_c: float = 8.0
+    max_solve_vertices: int = 40_000
+    falloff: float = 0.2
+    geodesic_limit: float = 0.3
+    min_weight: float = 0.01
+
+    def __post_init__(self):
+        if self.method not in ("heat", "geodesic"):
+            raise WeightError(f"weights method must be 'heat' or 'geodesic', got {self.method!r}")
+        if not 0 <= self.falloff <= 1:
+            raise WeightError(f"falloff must lie in [0, 1], got {self.falloff}")
+
+
+@dataclass(frozen=True, eq=False)
+class Bones:
+    """Joint segments: ``start``/``end`` (S, 3) and ``joint`` (S,) owner of each."""
+
+    start: np.ndarray
+    end: np.ndarray
+    joint: np.ndarray
+    joint_count: int
+
+
+def skeleton_bones(positions: np.ndarray, parents: np.ndarray, tips: dict | None = None) -> Bones:
+    """Segments of every joint: to each child, and from any joint to each point of
+    ``tips[j]`` (points an end joint reaches to: fingertip, top of the head); a
+    childless joint without tips gets a short stub along its parent bone."""
+    tips = tips or {}
+    positions = np.asarray(positions, np.float64)
+    parents = np.asarray(parents)
+    j = len(positions)
+    starts, ends, owner = [], [], []
+    has_child = np.zeros(j, bool)
+    for c in range(j):
+        p = parents[c]
+        if p >= 0:
+            starts.append(positions[p])
+            ends.append(positions[c])
+            owner.append(p)
+            has_child[p] = True
+    for k in range(j):
+        ends_k = [np.asarray(t, np.float64) for t in tips.get(k, [])]
+        if not ends_k and not has_child[k]:
+            p = parents[k]
+            d = positions[k] - positions[p] if p >= 0 else np.array([0.0, 0.1, 0.0])
+            ends_k = [positions[k] + 0.3 * d]
+        for end in ends_k:
+            starts.append(positions[k])
+            ends.append(end)
+            owner.append(k)
+    return Bones(np.array(starts), np.array(ends), np.array(owner), j)
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def _segment_distance(points: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """Distances (N, S) from points (N, 3) to segments a->b (S, 3) and the closest
+    points (N, S, 3). Where the closest point is an end of the segment, a small share
+    (10 %) of how far the point lies beyond that end is added: two bones meeting at a
+    joint are otherwise exactly as near to the points around it, and the tie would be
+    broken by joint order (left before right) instead of geometry."""
+    ab = b - a
+    denom = np.maximum((ab * ab).sum(1), 1e-18)
+    t_raw = ((points[:, None, :] - a[None]) * ab[None]).sum(-1) / denom[None]
+    t = np.clip(t_raw, 0.0, 1.0)
+    closest = a[None] + t[..., None] * ab[None]
+    beyond = np.abs(t_raw - t) * np.sqrt(denom)[None]
+    return np.linalg.norm(points[:, None, :] - closest, axis=-1) + 0.1 * beyond, closest
+
+
+def joint_distances(points: np.ndarray, bones: Bones, chunk: int = 65536):
+    """(N, J) distance from each point to the nearest segment of each joint, and
+    (N, J, 3) the closest point on it."""
+    n = len(points)
+    dist = np.full((n, bones.joint_count), np.inf)
+    close = np.zeros((n, bones.joint_count, 3))
+    for s0 in range(0, n, chunk):
+        p = points[s0:s0 + chunk]
+        d, c = _segment_distance(p, bones.start, bones.end)
+        for s in range(len(bones.joint)):          # loop over segments (bones), not vertices
+            jj = bones.joint[s]
+            better = d[:, s] < dist[s0:s0 + chunk, jj]
+            dist[s0:s0 + chunk, jj] = np.where(better, d[:, s], dist[s0:s0 + chunk, jj])
+            close[s0:s0 + chunk, jj] = np.where(better[:, None], c[:, s], close[s0:s0 + chunk, jj])
+    return dist, close
+
+
+def _inside(grid: VoxelGrid, solid: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    idx = np.floor((pts - grid.origin) / grid.size).astype(np.int64)
+    shape = np.asarray(solid.shape)
+    ok = np.all((idx >= 0) & (idx < shape), axis=-1)
+    idx = np.clip(idx, 0, shape - 1)
+    return ok & solid[idx[..., 0], idx[..., 1], idx[..., 2]]
+
+
+def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray):
+    """(K, M): the cotangent stiffness matrix K = -L (symmetric positive
+    semi-definite, K_ij = -(cot a + cot b) / 2) and the lumped (barycentric) vertex
+    areas M (V,). Obtuse or degenerate triangles are handled by clamping each cotangent
+    to [-1e3, 1e3]."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    n = len(v)
+    tri = v[f]
+    rows, cols, vals = [], [], []
+    for k in range(3):
+        i, j, o = f[:, (k + 1) % 3], f[:, (k + 2) % 3], k
+        u = tri[:, (k + 1) % 3] - tri[:, o]
+        w = tri[:, (k + 2) % 3] - tri[:, o]
+        cross = np.linalg.norm(np.cross(u, w), axis=1)
+        cot = (u * w).sum(1) / np.maximum(cross, 1e-20)
+        cot = np.clip(cot, -1e3, 1e3) * 0.5
+        rows += [i, j]
+        cols += [j, i]
+        vals += [-cot, -cot]
+    r = np.concatenate(rows)
+    c = np.concatenate(cols)
+    x = np.concatenate(vals)
+    off = sparse.csr_matrix((x, (r, c)), shape=(n, n))
+    diag = -np.asarray(off.sum(axis=1)).ravel()
+    K = off + sparse.diags(diag)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+    M = np.bincount(f.ravel(), np.repeat(area / 3.0, 3), minlength=n)
+    return K.tocsc(), M
+
+
+# --------------------------------------------------------------------------- bone heat
+
+
+def _visible_nearest(points: np.ndarray, grid: VoxelGrid, bones: Bones, candidates: int = 4,
+                     samples: int = 10):
+    """Per point: index of the nearest joint whose closest segment point is visible
+    through the volume (else the nearest joint, flagged), and its distance."""
+    dist, close = joint_distances(points, bones)
+    k = min(candidates, bones.joint_count)
+    order = np.argsort(dist, axis=1)[:, :k]                       # (N, k)
+    d_k = np.take_along_axis(dist, order, 1)
+    c_k = np.take_along_axis(close, order[..., None], 1)          # (N, k, 3)
+    # A slightly grown volume: a surface vertex may sit in a voxel the carving missed.
+    solid = ndimage.binary_dilation(grid.solid, iterations=1)
+    ts = np.linspace(0.1, 1.0, samples)
+    seg = points[:, None, None, :] + ts[None, None, :, None] * (c_k[:, :, None, :] - points[:, None, None, :])
+    vis = _inside(grid, solid, seg).all(axis=2)                   # (N, k)
+    first = np.argmax(vis, axis=1)
+    any_vis = vis.any(axis=1)
+    first = np.where(any_vis, first, 0)
+    j = np.take_along_axis(order, first[:, None], 1)[:, 0]
+    d = np.take_along_axis(d_k, first[:, None], 1)[:, 0]
+    return j, d, any_vis, dist
+
+
+def _cluster_mesh(vertices: np.ndarray, faces: np.ndarray, target: int):
+    """A coarse copy of the mesh by vertex clustering on a regular grid sized for about
+    ``target`` vertices. Returns coarse (vertices, faces) and, per fine vertex, its
+    cluster (coarse vertex) index."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    lo = v.min(0)
+    n = len(v)
+    # Cell size from the surface area: about target cells hold surface.
+    tri = v[f]
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    cell = float(np.sqrt(area / target))
+    for _ in range(8):
+        key = np.floor((v - lo) / cell).astype(np.int64)
+        dims = key.max(0) + 1
+        flat = (key[:, 0] * dims[1] + key[:, 1]) * dims[2] + key[:, 2]
+        uniq, cluster = np.unique(flat, return_inverse=True)
+        if len(uniq) <= 1.3 * target or len(uniq) >= n:
+            break
+        cell *= np.sqrt(len(uniq) / target)
+    m = len(uniq)
+    cnt = np.bincount(cluster, minlength=m)
+    cv = np.stack([np.bincount(cluster, v[:, k], m) for k in range(3)], 1) / cnt[:, None]
+    cf = cluster[f]
+    keep = (cf[:, 0] != cf[:, 1]) & (cf[:, 1] != cf[:, 2]) & (cf[:, 0] != cf[:, 2])
+    cf = cf[keep]
+    _, first = np.unique(np.sort(cf, axis=1), axis=0, return_index=True)
+    return cv, cf[np.sort(first)], cluster
+
+
+def _heat_solve(vertices, faces, grid, bones, c):
+    j, d, any_vis, _ = _visible_nearest(vertices, grid, bones)
+    n = len(vertices)
+    K, M = cotangent_laplacian(vertices, faces)
+    Hd = c / np.maximum(d, 1e-3 * grid.size) ** 2
+    # Vertices that see no bone (props outside the volume) still get a weak pull to
+    # the nearest one so that every component of the surface has a solution.
+    Hd = np.where(any_vis, Hd, 0.01 * Hd)
+    MH = np.maximum(M, 1e-12) * Hd
+    A = (K + sparse.diags(MH)).tocsc()
+    lu = sla.splu(A, permc_spec="COLAMD")
+    B = np.zeros((n, bones.joint_count))
+    B[np.arange(n), j] = MH
+    W = lu.solve(B)
+    return np.clip(W, 0.0, 1.0)
+
+
+def bone_heat(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid, bones: Bones,
+              settings: WeightSettings = WeightSettings()) -> np.ndarray:
+    """(V, J) bone-heat weights (rows not yet normalised)."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if len(v) <= settings.max_solve_vertices:
+        return _heat_solve(v, f, grid, bones, settings.heat_c)
+    cv, cf, cluster = _cluster_mesh(v, f, settings.max_solve_vertices)
+    Wc = _heat_solve(cv, cf, grid, bones, settings.heat_c)
+    # Carry back: inverse-distance weights over the nearest coarse vertices, trusting
+    # only those about as near as the nearest (no bleeding across a gap to the next
+    # finger).
+    tree = cKDTree(cv)
+    dd, ii = tree.query(v, k=4)
+    dd = np.maximum(dd, 1e-9)
+    near = dd <= 1.5 * dd[:, :1] + 1e-9
+    wgt = np.where(near, 1.0 / dd ** 2, 0.0)
+    # The vertex's own cluster always counts.
+    own = ii == cluster[:, None]
+    wgt = np.where(own, np.maximum(wgt, 1.0 / dd[:, :1] ** 2), wgt)
+    wgt /= wgt.sum(1, keepdims=True)
+    return np.einsum("vk,vkj->vj", wgt, Wc[ii])
+
+
+# --------------------------------------------------------------------------- geodesic binding
+
+
+def _bone_voxels(g: VoxelGraph, grid: VoxelGrid, bones: Bones, joint: int) -> np.ndarray:
+    """Graph nodes of the inside voxels the joint's segments pass through (the nearest
+    inside voxel where a segment runs outside the volume)."""
+    segs = np.flatnonzero(bones.joint == joint)
+    pts = []
+    for s in segs:
+        length = np.linalg.norm(bones.end[s] - bones.start[s])
+        k = max(2, int(np.ceil(length / (0.5 * grid.size))) + 1)
+        t = np.linspace(0, 1, k)[:, None]
+        pts.append(bones.start[s] + t * (bones.end[s] - bones.start[s]))
+    pts = np.concatenate(pts)
+    idx = grid.index_of(pts)
+    flat = np.ravel_multi_index(tuple(idx.T), grid.shape)
+    nodes = g.node[flat]
+    nodes = nodes[nodes >= 0]
+    if len(nodes) == 0:
+        nodes = np.array([g.nearest_node(p) for p in pts[[0, len(pts) // 2, -1]]])
+    return np.unique(nodes)
+
+
+def geodesic_binding(vertices: np.ndarray, grid: VoxelGrid, bones: Bones,
+                     settings: WeightSettings = WeightSettings(), graph: VoxelGraph | None = None
+                     ) -> np.ndarray:
+    """(V, J) geodesic voxel binding weights (rows not yet normalised)."""
+    g = graph if graph is not None else VoxelGraph(grid.solid, grid.origin, grid.size)
+    # Each vertex reads the voxel it lies in, or the nearest inside voxel.
+    idx = grid.index_of(vertices)
+    flat = np.ravel_multi_index(tuple(idx.T), grid.shape)
+    node = g.node[flat].astype(np.int64)
+    outside = np.flatnonzero(node < 0)
+    if len(outside):
+        _, nn = cKDTree(g.points).query(np.asarray(vertices, np.float64)[outside])
+        node[outside] = nn
+    a = settings.falloff
+    height = float(np.ptp(g.points[:, 1])) + grid.size
+    limit = settings.geodesic_limit * height
+    W = np.zeros((len(vertices), bones.joint_count))
+    for j in range(bones.joint_count):                     # one Dijkstra per joint
+        d = g.geodesic(_bone_voxels(g, grid, bones, j), limit=limit)
+        dv = d[node] / grid.size + 1.0
+        W[:, j] = np.where(np.isfinite(dv), 1.0 / ((1 - a) * dv + a * dv * dv) ** 2, 0.0)
+    # A vertex farther than the limit from every bone (a distant prop) takes its
+    # nearest joint.
+    empty = W.sum(1) <= 0
+    if empty.any():
+        dist, _ = joint_distances(np.asarray(vertices, np.float64)[empty], bones)
+        W[np.flatnonzero(empty), np.argmin(dist, 1)] = 1.0
+    return W
+
+
+# --------------------------------------------------------------------------- both
+
+
+def top_influences(W: np.ndarray, min_weight: float = 0.0):
+    """The 4 largest influences of each row of (V, J) weights, renormalised:
+    (joints (V, 4) uint16, weights (V, 4) float32)."""
+    W = np.asarray(W, np.float64)
+    total = W.sum(1, keepdims=True)
+    if np.any(total <= 0):
+        k = int(np.flatnonzero(total[:, 0] <= 0)[0])
+        raise WeightError(f"vertex {k} received no weight from any joint")
+    W = W / total
+    k = min(INFLUENCES, W.shape[1])
+    top = np.argsort(-W, axis=1, kind="stable")[:, :k]
+    w = np.take_along_axis(W, top, 1)
+    w = np.where(w >= min_weight, w, 0.0)
+    w[:, 0] = np.maximum(w[:, 0], 1e-12)
+    if k < INFLUENCES:
+        top = np.pad(top, ((0, 0), (0, INFLUENCES - k)))
+        w = np.pad(w, ((0, 0), (0, INFLUENCES - k)))
+    return normalize_weights(top, w)
+
+
+def compute_weights(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid, bones: Bones,
+                    settings: WeightSettings = WeightSettings(), graph: VoxelGraph | None = None):
+    """Skinning influences of every mesh vertex: (joints (V, 4) uint16, weights (V, 4)
+    float32 summing to 1) and the dense (V, J) weights before truncation."""
+    v = np.asarray(vertices, np.float64)
+    if settings.method == "heat":
+        W = bone_heat(v, faces, grid, bones, settings)
+        # Rows the diffusion left empty (numerically): fall back to the nearest joint.
+        empty = W.sum(1) <= 1e-9
+        if empty.any():
+            dist, _ = joint_distances(v[empty], bones)
+            W[empty, np.argmin(dist, 1)] = 1.0
+    else:
+        W = geodesic_binding(v, grid, bones, settings, graph)
+    jt, wt = top_influences(W, settings.min_weight)
+    return jt, wt, W
