@@ -219,6 +219,34 @@ def cmd_capture(args) -> int:
     return 0
 
 
+def cmd_rig(args) -> int:
+    from dataclasses import replace
+
+    from avatars import gltf
+    from capture.rigging import RigSettings, rig_mesh
+
+    base = RigSettings()
+    settings = replace(base, up=args.up, front=args.front,
+                       weights=replace(base.weights, method=args.weights),
+                       voxels=replace(base.voxels, voxel_size=args.voxel) if args.voxel else base.voxels)
+
+    def progress(stage, seconds):
+        print(f"  {stage:<10} {seconds:7.2f} s", file=sys.stderr)
+
+    avatar, report = rig_mesh(args.mesh, settings=settings, progress=progress)
+    gltf.write(args.out, avatar)
+    if args.report:
+        Path(args.report).write_text(json.dumps(report.to_json(), indent=2, default=str))
+    if args.preview:
+        from runtime.preview import write_preview
+
+        write_preview(avatar, args.preview)
+    total = report.timings.get("total", sum(report.timings.values()))
+    print(f"rigged {args.mesh}: {avatar.mesh.vertex_count} vertices, {avatar.skeleton.joint_count} "
+          f"joints, confidence {report.confidence:.2f}, {total:.2f} s -> {args.out}")
+    return 0
+
+
 # ------------------------------------------------------------------ parser
 
 
@@ -276,6 +304,17 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="simulation seed")
     s.add_argument("--reduced", action="store_true", help="simulate at 320x240 (fast)")
     s.set_defaults(func=cmd_capture)
+
+    s = sub.add_parser("rig", help="rig a humanoid mesh (skeleton + skinning weights) into a GLB")
+    s.add_argument("mesh", help=".ply, .obj or .glb (a rigged GLB is re-rigged from its mesh)")
+    s.add_argument("-o", "--out", required=True)
+    s.add_argument("--up", default="y", choices=("y", "-y", "z", "-z", "x", "-x"))
+    s.add_argument("--front", default="z", choices=("z", "-z", "x", "-x", "y", "-y"))
+    s.add_argument("--weights", default="heat", choices=("heat", "geodesic"))
+    s.add_argument("--voxel", type=float, help="voxel size in metres (default: 192 cells along the height)")
+    s.add_argument("--report", help="write a JSON report (joints, timings, memory, confidence)")
+    s.add_argument("--preview", help="render a front view PNG")
+    s.set_defaults(func=cmd_rig)
 
     mot = sub.add_parser("motions", help="motion clips: list, import, retarget")
     msub = mot.add_subparsers(dest="motions_command", required=True)
