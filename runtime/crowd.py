@@ -1,0 +1,275 @@
+"""Crowd agents and steering: goal seeking, wandering and collision avoidance.
+
+:class:`Crowd` keeps N agents as arrays: ground position (x, z), radius, desired speed,
+goal, wander angle. Per frame:
+
+- :meth:`Crowd.desired_velocity` combines, for every agent at once,
+  *goal seeking* (towards the goal at the desired speed, slowing within
+  ``arrive_distance``; a reached goal is replaced by a new random one inside the world
+  bounds), *wandering* (Reynolds: a direction that random-walks around the heading)
+  and *predictive collision avoidance* (time to collision with each of the
+  ``max_neighbours`` nearest agents within ``sensing_radius``, found with one
+  :class:`scipy.spatial.cKDTree` query; the avoidance push grows as the collision
+  nears, along the separation at the moment of closest approach; Karamouzas, Skinner
+  and Guy 2014 use the same time-to-collision idea), plus *separation* for agents
+  already touching, and a soft wall at the bounds. The result goes to
+  :class:`runtime.locomotion.Locomotion`, which turns and accelerates within its limits
+  and moves each agent by its animation's root motion.
+- :meth:`Crowd.resolve_overlaps` then projects overlapping bodies apart (a few
+  vectorised Jacobi passes over the overlapping pairs from ``cKDTree.query_pairs``),
+  so that no two bodies interpenetrate by more than a small tolerance: the foot-plant
+  IK absorbs the few millimetres this moves a near character.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+class CrowdError(ValueError):
+    """Bad crowd input (shapes, settings)."""
+
+
+@dataclass(frozen=True)
+class SteeringSettings:
+    """Steering parameters (metres, seconds).
+
+    bounds: (xmin, zmin, xmax, zmax) of the walkable area (goals are drawn in it, a
+        soft wall keeps agents inside), or None for an unbounded world.
+    arrive_distance: agents slow down within this distance of their goal.
+    goal_radius: a goal this close counts as reached (a new one is drawn).
+    wander_strength: length of the wander vector relative to the desired speed.
+    wander_rate: rad/sqrt(s) of the wander angle's random walk.
+    sensing_radius, max_neighbours: the neighbours each agent considers.
+    time_horizon: seconds; collisions further ahead are ignored.
+    avoid_strength: m/s of push at an imminent collision.
+    separation_strength: m/s of push per metre of interpenetration (plus margin).
+    personal_space: metres added to the radii for separation.
+    projection_iterations: Jacobi passes of :meth:`Crowd.resolve_overlaps`.
+    """
+
+    bounds: tuple | None = (-20.0, -20.0, 20.0, 20.0)
+    arrive_distance: float = 1.5
+    goal_radius: float = 0.6
+    wander_strength: float = 0.25
+    wander_rate: float = 1.2
+    sensing_radius: float = 4.0
+    max_neighbours: int = 7
+    time_horizon: float = 2.5
+    avoid_strength: float = 1.2
+    separation_strength: float = 4.0
+    personal_space: float = 0.15
+    wall_distance: float = 1.0
+    projection_iterations: int = 12
+
+    def __post_init__(self):
+        if self.bounds is not None:
+            b = tuple(float(x) for x in self.bounds)
+            if len(b) != 4 or not (b[0] < b[2] and b[1] < b[3]):
+                raise CrowdError(f"bounds {self.bounds}: expected (xmin, zmin, xmax, zmax) with min < max")
+        if self.max_neighbours < 1 or self.projection_iterations < 0:
+            raise CrowdError("max_neighbours must be >= 1 and projection_iterations >= 0")
+
+
+class Crowd:
+    """N steering agents (see the module doc).
+
+    position: (N, 2) x, z metres; radius: (N,) or scalar body radius; desired_speed:
+    (N,) or scalar m/s; goal: (N, 2) or None (random goals in the bounds).
+    """
+
+    def __init__(self, position, radius=0.3, desired_speed=1.3, goal=None,
+                 settings: SteeringSettings = SteeringSettings(), seed: int = 0):
+        p = np.array(position, np.float64)
+        if p.ndim != 2 or p.shape[1] != 2:
+            raise CrowdError(f"position: expected (N, 2) x, z, got {p.shape}")
+        n = len(p)
+        self.settings = settings
+        self.rng = np.random.default_rng(seed)
+        self.position = p
+        self.radius = np.broadcast_to(np.asarray(radius, np.float64), (n,)).copy()
+        self.desired_speed = np.broadcast_to(np.asarray(desired_speed, np.float64), (n,)).copy()
+        if np.any(self.radius <= 0) or np.any(self.desired_speed < 0):
+            raise CrowdError("radius must be > 0 and desired_speed >= 0 for every agent")
+        self.goal = self.random_points(n) if goal is None else np.array(goal, np.float64).reshape(n, 2)
+        self.wander = self.rng.uniform(-np.pi, np.pi, n)
+        self.velocity = np.zeros((n, 2))
+        self.goals_reached = np.zeros(n, np.int64)
+        self.heading = np.zeros(n)
+        #: neighbour search: "numba" (compiled grid) or "kdtree" (scipy)
+        self.backend = "numba"
+
+    @property
+    def count(self) -> int:
+        return len(self.position)
+
+    def random_points(self, k: int) -> np.ndarray:
+        """(k, 2) uniform points inside the bounds (a 40 m square when unbounded)."""
+        b = self.settings.bounds or (-20.0, -20.0, 20.0, 20.0)
+        m = min(1.0, 0.25 * (b[2] - b[0]), 0.25 * (b[3] - b[1]))
+        return np.stack([self.rng.uniform(b[0] + m, b[2] - m, k), self.rng.uniform(b[1] + m, b[3] - m, k)], 1)
+
+    def _neighbours(self, backend: str | None = None):
+        """(N, K) indices of each agent's nearest neighbours within the sensing radius
+        and a validity mask: a compiled uniform-grid search (``backend="numba"``, the
+        default) or :class:`scipy.spatial.cKDTree` (``"kdtree"``); the same result."""
+        s = self.settings
+        n = self.count
+        k = min(s.max_neighbours, n - 1)
+        backend = backend or self.backend
+        if backend == "numba":
+            from . import _fast
+
+            j = np.empty((n, k), np.int64)
+            d2 = np.empty((n, k))
+            p = self.position
+            _fast.kernels().grid_knn(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]),
+                                     float(s.sensing_radius), float(s.sensing_radius), j, d2)
+        else:
+            tree = cKDTree(self.position)
+            self._tree = tree                  # reused by resolve_overlaps (with a margin)
+            d, j = tree.query(self.position, k=k + 1, distance_upper_bound=s.sensing_radius)
+            j = j.reshape(n, k + 1)[:, 1:]     # drop self
+        valid = j < n
+        return None, np.where(valid, j, 0), valid
+
+    def desired_velocity(self, dt: float, heading=None, velocity=None) -> np.ndarray:
+        """(N, 2) desired ground velocities. heading: (N,) current headings (for
+        wandering), velocity: (N, 2) current velocities (for avoidance); defaults: the
+        last values given."""
+        s = self.settings
+        n = self.count
+        if n == 0:
+            return np.zeros((0, 2))
+        if heading is not None:
+            self.heading = np.asarray(heading, np.float64)
+        if velocity is not None:
+            self.velocity = np.asarray(velocity, np.float64)
+        p, v = self.position, self.velocity
+        # goal seeking (new goals for agents that arrived)
+        to_goal = self.goal - p
+        dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        arrived = dist < s.goal_radius
+        if np.any(arrived):
+            self.goal[arrived] = self.random_points(int(arrived.sum()))
+            self.goals_reached[arrived] += 1
+            to_goal = self.goal - p
+            dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        speed = self.desired_speed * np.minimum(1.0, dist / s.arrive_distance)
+        want = to_goal / np.maximum(dist, 1e-9)[:, None] * speed[:, None]
+        # wandering
+        self.wander += self.rng.normal(0.0, s.wander_rate * np.sqrt(max(dt, 1e-9)), n)
+        self.wander = np.clip(self.wander, -1.2, 1.2)
+        wa = self.heading + self.wander
+        want += s.wander_strength * self.desired_speed[:, None] * np.stack([np.sin(wa), np.cos(wa)], 1)
+        # predictive avoidance and separation with the nearest neighbours (component
+        # arrays: reductions over a length-2 axis are slow in numpy)
+        if n > 1:
+            _, j, valid = self._neighbours()
+            px, pz, vx, vz = p[:, 0], p[:, 1], v[:, 0], v[:, 1]
+            xx = px[j] - px[:, None]                               # (N, K) to neighbour
+            xz = pz[j] - pz[:, None]
+            dx = vx[:, None] - vx[j]                               # closing velocity
+            dz = vz[:, None] - vz[j]
+            r = self.radius[:, None] + self.radius[j]
+            a = dx * dx + dz * dz
+            bb = xx * dx + xz * dz
+            d2 = xx * xx + xz * xz
+            c = d2 - r * r
+            disc = bb * bb - a * c
+            ok = (a > 1e-9) & (disc > 0)
+            tau = np.where(ok, (bb - np.sqrt(np.where(ok, disc, 0.0))) / np.where(ok, a, 1.0), np.inf)
+            hit = valid & (tau > 0) & (tau < s.time_horizon) & (c > 0)
+            th = np.where(hit, tau, 0.0)
+            sx = -(xx - dx * th)                                   # away from the neighbour at impact
+            sz = -(xz - dz * th)
+            sl = np.sqrt(sx * sx + sz * sz)
+            tau_h = np.where(hit, tau, s.time_horizon)
+            mag = np.where(hit, (s.time_horizon - tau_h) / (s.time_horizon * np.maximum(tau_h, 0.2)), 0.0)
+            mag = s.avoid_strength * mag / np.maximum(sl, 1e-9)
+            d = np.sqrt(d2)
+            pen = np.where(valid, r + s.personal_space - d, 0.0)
+            push = s.separation_strength * np.maximum(pen, 0.0) / np.maximum(d, 1e-9)
+            want[:, 0] += (sx * mag - xx * push).sum(axis=1)
+            want[:, 1] += (sz * mag - xz * push).sum(axis=1)
+        # soft walls
+        if s.bounds is not None:
+            b0 = np.array(s.bounds[:2])
+            b1 = np.array(s.bounds[2:])
+            want += np.maximum(0.0, s.wall_distance - (p - b0)) * 2.0
+            want -= np.maximum(0.0, s.wall_distance - (b1 - p)) * 2.0
+        top = np.maximum(self.desired_speed * 1.25, 0.3)
+        norm = np.hypot(want[:, 0], want[:, 1])
+        return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
+
+    def resolve_overlaps(self, tolerance: float = 0.02) -> int:
+        """Push overlapping bodies apart (and back inside the bounds); returns the
+        number of overlapping pairs found in the first pass."""
+        s = self.settings
+        n = self.count
+        if n < 2:
+            return 0
+        rmax = float(self.radius.max())
+        tree = getattr(self, "_tree", None)
+        if tree is None or tree.n != n:
+            tree = cKDTree(self.position)
+        # the tree may be from this frame's steering, before the agents moved: a margin
+        # of 0.4 m covers a frame's travel even at 12 m/s and 30 fps
+        pairs = tree.query_pairs(2 * rmax + 0.4, output_type="ndarray")
+        self._tree = None
+        if len(pairs) == 0:
+            self._clamp()
+            return 0
+        i0, j0 = pairs[:, 0], pairs[:, 1]
+        rsum = self.radius[i0] + self.radius[j0] + tolerance
+        first = 0
+        for it in range(max(s.projection_iterations, 1)):
+            x = self.position[j0] - self.position[i0]
+            d = np.hypot(x[:, 0], x[:, 1])
+            pen = rsum - d
+            over = pen > 0
+            if it == 0:
+                first = int(over.sum())
+            if not np.any(over):
+                break
+            i, j, x, d, pen = i0[over], j0[over], x[over], d[over], pen[over]
+            zero = d < 1e-9              # coincident agents: separate along a random direction
+            if np.any(zero):
+                ang = self.rng.uniform(0, 2 * np.pi, int(zero.sum()))
+                x[zero] = np.stack([np.cos(ang), np.sin(ang)], 1)
+                d[zero] = 1.0
+            u = x / d[:, None] * (0.5 * pen)[:, None]
+            ij = np.concatenate([i, j])
+            cx = np.bincount(ij, np.concatenate([-u[:, 0], u[:, 0]]), minlength=n)
+            cz = np.bincount(ij, np.concatenate([-u[:, 1], u[:, 1]]), minlength=n)
+            cnt = np.bincount(ij, minlength=n)
+            # Jacobi, over-relaxed by 1.4 / sqrt(contacts): converges in a few passes
+            f = 1.4 / np.sqrt(np.maximum(cnt, 1.0))
+            self.position[:, 0] += cx * f
+            self.position[:, 1] += cz * f
+            self._clamp()
+        return first
+
+    def _clamp(self) -> None:
+        b = self.settings.bounds
+        if b is not None:
+            self.position[:, 0] = np.clip(self.position[:, 0], b[0] + self.radius, b[2] - self.radius)
+            self.position[:, 1] = np.clip(self.position[:, 1], b[1] + self.radius, b[3] - self.radius)
+
+    def overlaps(self) -> np.ndarray:
+        """(P,) interpenetration depth / radius (of the smaller body) of every
+        overlapping pair, metres per metre (empty when none overlap)."""
+        if self.count < 2:
+            return np.zeros(0)
+        tree = cKDTree(self.position)
+        pairs = tree.query_pairs(2 * float(self.radius.max()), output_type="ndarray")
+        if len(pairs) == 0:
+            return np.zeros(0)
+        i, j = pairs[:, 0], pairs[:, 1]
+        d = np.linalg.norm(self.position[j] - self.position[i], axis=1)
+        pen = self.radius[i] + self.radius[j] - d
+        rel = pen / np.minimum(self.radius[i], self.radius[j])
+        return rel[rel > 0]

@@ -1,0 +1,122 @@
+"""The applications, headless: play and crowd record MP4 and PNG frames that show the
+characters (pixels differ from the empty scene where they stand); a window without a
+display says so in one line; the runtime benchmark reports its figures."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from runtime import GLContext, NoDisplayError, Renderer
+from runtime.app import AppError, bench_runtime, crowd, parse_size, play
+
+SIZE = (320, 240)
+
+
+def empty_frame(camera):
+    with GLContext(*camera.size) as gl, Renderer(gl) as r:
+        r.begin_frame(camera)
+        r.end_frame()
+        return gl.read_color()
+
+
+def characters_seen(frame, empty, camera, positions, height=1.6, box=4):
+    """How many characters change the pixels around their projected middle."""
+    mid = np.asarray(positions, np.float64) + [0.0, 0.5 * height, 0.0]
+    px, depth = camera.project(mid)
+    diff = np.abs(frame.astype(int) - empty.astype(int)).max(axis=2) > 24
+    h, w = diff.shape
+    seen = 0
+    for (x, y), d in zip(px, depth):
+        if d <= 0 or not (box <= x < w - box and box + 20 <= y < h - box):
+            continue
+        xi, yi = int(x), int(y)
+        if diff[yi - box:yi + box + 1, xi - box:xi + box + 1].any():
+            seen += 1
+    return seen
+
+
+def frames_of(folder):
+    return [np.asarray(Image.open(p).convert("RGB")) for p in sorted(folder.glob("*.png"))]
+
+
+def test_play_records_png_and_mp4(tmp_path, shared_data):
+    glb = shared_data / "gltf" / "CesiumMan.glb"
+    out = play(glb, clip="walk", record=tmp_path / "png", frames=6, size=SIZE)
+    assert out["recorded"] == 6 and "walk" in out["clip"]
+    frames = frames_of(tmp_path / "png")
+    assert len(frames) == 6 and frames[0].shape == (SIZE[1], SIZE[0], 3)
+    empty = empty_frame(out["camera"])
+    assert characters_seen(frames[-1], empty, out["camera"], out["positions"], out["height"]) == 1
+    diff = np.abs(frames[-1].astype(int) - empty.astype(int)).max(axis=2) > 24
+    assert diff[30:].sum() > 1500                       # a character, not just the text line
+    mp4 = play(glb, record=tmp_path / "cesium.mp4", frames=6, size=SIZE)      # its own animation
+    import imageio.v2 as imageio
+
+    video = [f for f in imageio.get_reader(str(tmp_path / "cesium.mp4"))]
+    assert len(video) == 6 and video[0].shape == (SIZE[1], SIZE[0], 3)
+    assert characters_seen(video[-1], empty_frame(mp4["camera"]), mp4["camera"], mp4["positions"],
+                           mp4["height"]) == 1
+
+
+def test_crowd_records_frames_that_show_the_crowd(tmp_path, monkeypatch):
+    monkeypatch.setenv("AVATAR_LIBRARY", str(tmp_path / "no-library"))
+    out = crowd(count=40, seed=3, record=tmp_path / "crowd.mp4", frames=5, size=SIZE)
+    assert out["recorded"] == 5 and out["count"] == 40
+    import imageio.v2 as imageio
+
+    video = [f for f in imageio.get_reader(str(tmp_path / "crowd.mp4"))]
+    assert len(video) == 5 and video[0].shape == (SIZE[1], SIZE[0], 3)
+    out = crowd(count=40, seed=3, record=tmp_path / "frames", frames=5, size=SIZE)
+    frames = frames_of(tmp_path / "frames")
+    assert len(frames) == 5
+    cam = out["camera"]
+    px, depth = cam.project(out["positions"])
+    inside = ((px[:, 0] > 4) & (px[:, 0] < SIZE[0] - 4) & (px[:, 1] > 24) & (px[:, 1] < SIZE[1] - 4)
+              & (depth > 0)).sum()
+    seen = characters_seen(frames[-1], empty_frame(cam), cam, out["positions"], 1.7)
+    assert inside >= 10 and seen >= 0.8 * inside
+
+
+def test_crowd_with_a_library_and_guests(tmp_path, shared_data):
+    from avatars.library import Library
+    from capture.subjects import HumanShape, MeshingSettings, parametric_human
+
+    lib = Library.open(tmp_path / "lib", create=True)
+    lib.add_subject("dee")
+    lib.add_capture("dee", parametric_human(HumanShape(height=1.7), MeshingSettings(voxel=0.03)).to_avatar(),
+                    "2026-03-01T09:00:00+00:00")
+    out = crowd(library=tmp_path / "lib", count=12, frames=3, record=tmp_path / "f", size=SIZE,
+                gltf=[shared_data / "gltf" / "CesiumMan.glb"])
+    assert out["kinds"] == 2 and out["count"] == 13 and out["recorded"] == 3
+
+
+def test_window_without_display(monkeypatch, shared_data):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(NoDisplayError) as err:
+        play(shared_data / "gltf" / "CesiumMan.glb", window=True)
+    msg = str(err.value)
+    assert "\n" not in msg and "--record" in msg
+    with pytest.raises(NoDisplayError, match="--record"):
+        crowd(count=5, window=True)
+
+
+def test_bad_requests(tmp_path):
+    with pytest.raises(AppError, match="WIDTHxHEIGHT"):
+        parse_size("big")
+    with pytest.raises(FileNotFoundError):
+        play(tmp_path / "missing.glb")
+    with pytest.raises(AppError, match="even"):
+        crowd(count=3, record=tmp_path / "odd.mp4", frames=2, size=(321, 240))
+
+
+def test_bench_runtime_reports(capsys):
+    res = bench_runtime(60, json=True, frames=4, near=20, size=SIZE)
+    assert {"count", "update_ms", "frame_ms", "renderer"} <= set(res)
+    assert res["count"] == 60 and res["update_ms"] > 0 and res["frame_ms"] > 0
+    assert isinstance(res["renderer"], str) and res["renderer"]
+    import json
+
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["count"] == 60
