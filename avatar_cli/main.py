@@ -247,6 +247,42 @@ def cmd_rig(args) -> int:
     return 0
 
 
+def _report_run(what: str, out: dict) -> None:
+    rec = f", recorded to {out['record']}" if out.get("record") else ""
+    frames = out.get("frames")
+    ms = out.get("frame_ms")
+    timing = f", {ms:.1f} ms per frame" if isinstance(ms, (int, float)) else ""
+    print(f"{what}: {frames} frames{timing}{rec}")
+
+
+def cmd_play(args) -> int:
+    from runtime.app import play
+
+    out = play(args.avatar, clip=args.clip, record=args.record, frames=args.frames,
+               window=args.window, size=args.size)
+    _report_run(f"played {args.avatar} ({out.get('clip')})", out)
+    return 0
+
+
+def cmd_crowd(args) -> int:
+    from runtime.app import crowd
+
+    out = crowd(library=args.library, count=args.count, seed=args.seed, window=args.window,
+                record=args.record, frames=args.frames, size=args.size, captures=args.captures,
+                gltf=tuple(args.gltf or ()))
+    _report_run(f"crowd of {out.get('count')} characters ({out.get('kinds')} avatars from "
+                f"{out.get('source')})", out)
+    return 0
+
+
+def cmd_bench_runtime(args) -> int:
+    from runtime.app import bench_runtime
+
+    bench_runtime(count=args.count, json=args.json, frames=args.frames, near=args.near,
+                  size=args.size, library=args.library)
+    return 0
+
+
 # ------------------------------------------------------------------ parser
 
 
@@ -316,6 +352,38 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--preview", help="render a front view PNG")
     s.set_defaults(func=cmd_rig)
 
+    def with_view(parser):
+        parser.add_argument("--window", action="store_true", help="open a window (needs a display)")
+        parser.add_argument("--record", help="headless recording: OUT.mp4 or a folder of PNGs")
+        parser.add_argument("--frames", type=int, help="frames to render (default 90 headless)")
+        parser.add_argument("--size", default="640x480", help="WIDTHxHEIGHT (default 640x480)")
+        return parser
+
+    s = with_view(sub.add_parser("play", help="play one character, in a window or headless"))
+    s.add_argument("avatar", help="a rigged .glb/.gltf")
+    s.add_argument("--clip", help="a clip of the file, or a default clip (idle, walk, run, jump, turn)")
+    s.set_defaults(func=cmd_play)
+
+    s = with_view(sub.add_parser("crowd", help="a crowd of everyone captured, walking, running, jumping"))
+    s.add_argument("--library", help="library folder (default $AVATAR_LIBRARY or ./avatar-library)")
+    s.add_argument("--count", type=int, default=200)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--captures", choices=("latest", "all"), default="latest",
+                   help="each subject's latest capture, or all dates mixed")
+    s.add_argument("--gltf", action="append", help="a rigged glTF character to add (repeatable)")
+    s.set_defaults(func=cmd_crowd)
+
+    bench = sub.add_parser("bench", help="benchmarks")
+    bsub = bench.add_subparsers(dest="bench_command", required=True)
+    s = bsub.add_parser("runtime", help="CPU update and headless frame time per frame")
+    s.add_argument("--count", type=int, default=1000)
+    s.add_argument("--near", type=int, default=200, help="characters with IK and gaze")
+    s.add_argument("--frames", type=int, default=60)
+    s.add_argument("--size", default="640x480")
+    s.add_argument("--library", help="use avatars from this library (default: CesiumMan-sized)")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_bench_runtime)
+
     mot = sub.add_parser("motions", help="motion clips: list, import, retarget")
     msub = mot.add_subparsers(dest="motions_command", required=True)
 
@@ -352,7 +420,15 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Package warnings (renormalised weights, left-out captures) as one 'note:' line."""
+    print(f"note: {message}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
+    import warnings
+
+    warnings.showwarning = _show_warning
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

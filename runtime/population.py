@@ -44,6 +44,10 @@ RETARGET_FORMAT = 1
 CLIP_KEYS = ("idle", "walk", "run", "jump", "turn")
 
 
+class PopulationWarning(UserWarning):
+    """Captures left out of a crowd (damaged, or not a drivable humanoid)."""
+
+
 class PopulationError(ValueError):
     """A population cannot be built as asked (empty library, bad count...)."""
 
@@ -355,18 +359,25 @@ class Population:
             cap = next(c for c in chosen if (c.subject_id, c.id) == (sid, cid))
             try:
                 av = lib.load(cap)
-            except ValueError as exc:
+                kinds.append(make_kind(av, f"{sid}/{cid}", clips, source=cap.path / "avatar.glb",
+                                       cache=cache))
+            except ValueError as exc:      # damaged, or not a humanoid the clips can drive
                 bad.append(f"{sid}/{cid}: {exc}")
                 kinds.append(None)
-                continue
-            kinds.append(make_kind(av, f"{sid}/{cid}", clips, source=cap.path / "avatar.glb", cache=cache))
-        ok = [k is not None for k in kinds]
-        if not any(ok):
-            raise PopulationError("no sampled capture could be loaded: " + "; ".join(bad))
+        ok = np.array([k is not None for k in kinds])
+        if not ok.any():
+            raise PopulationError("no sampled capture could be used: " + "; ".join(bad))
+        if bad:
+            import warnings
+
+            warnings.warn(f"left out of the crowd ({len(bad)} of {len(kinds)} captures): "
+                          + "; ".join(b.split(": ")[0] + ": " + b.split(": ", 1)[1][:120] for b in bad),
+                          PopulationWarning, stacklevel=2)
         kind_idx = np.array([index[(c.subject_id, c.id)] for c in chosen])
-        # drop damaged captures' characters, order characters by kind
-        good = np.array(ok)[kind_idx]
-        kind_idx = kind_idx[good]
+        # characters of unusable captures are drawn again from the usable ones (count kept)
+        usable = np.flatnonzero(ok)
+        lost = ~ok[kind_idx]
+        kind_idx[lost] = usable[rng.integers(0, len(usable), int(lost.sum()))]
         remap = np.cumsum(ok) - 1
         kind_of = np.sort(remap[kind_idx])
         return cls([k for k in kinds if k is not None], kind_of, np.ones(len(kind_of)), cache)

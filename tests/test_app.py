@@ -120,3 +120,25 @@ def test_bench_runtime_reports(capsys):
     import json
 
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["count"] == 60
+
+
+def test_cli_play_crowd_and_bench(tmp_path, capsys):
+    """The command line wires play / crowd / bench runtime (built-in mannequins when
+    there is no library)."""
+    import json
+
+    from avatar_cli.main import main
+    from avatars import gltf
+    from runtime import mannequin_avatar
+
+    glb = gltf.write(tmp_path / "m.glb", mannequin_avatar())
+    assert main(["play", str(glb), "--clip", "walk", "--record", str(tmp_path / "p.mp4"),
+                 "--frames", "6", "--size", "160x128"]) == 0
+    assert (tmp_path / "p.mp4").stat().st_size > 0
+    assert main(["crowd", "--count", "12", "--record", str(tmp_path / "frames"), "--frames", "3",
+                 "--size", "160x128", "--library", str(tmp_path / "nolib")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["bench", "runtime", "--count", "20", "--frames", "3", "--near", "5", "--size",
+                 "160x128", "--json"]) == 0
+    row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert row["count"] == 20 and {"update_ms", "frame_ms", "renderer"} <= set(row)

@@ -135,3 +135,22 @@ def test_errors(tmp_path):
         Population.from_library(lib, count=3)
     with pytest.raises(PopulationError, match="captures"):
         Population.from_library(lib, count=3, captures="some")
+
+
+def test_non_humanoid_captures_are_left_out_with_a_note(tmp_path):
+    from avatars.synthetic import tube_avatar
+    from runtime.population import PopulationWarning
+
+    lib = Library.open(tmp_path / "lib", create=True)
+    lib.add_subject("ana")
+    lib.add_subject("pipe")
+    lib.add_capture("ana", human(1.7), "2026-01-01T10:00:00+00:00")
+    lib.add_capture("pipe", tube_avatar(), "2026-01-01T10:00:00+00:00")
+    with pytest.warns(PopulationWarning, match=r"left out of the crowd \(1 of 2 captures\): pipe/"):
+        pop = Population.from_library(lib, count=20, seed=1, cache=RetargetCache(disk=False))
+    assert pop.count == 20 and [k.name.split("/")[0] for k in pop.kinds] == ["ana"]
+    only_pipe = Library.open(tmp_path / "lib2", create=True)
+    only_pipe.add_subject("pipe")
+    only_pipe.add_capture("pipe", tube_avatar(), "2026-01-01T10:00:00+00:00")
+    with pytest.raises(PopulationError, match="no sampled capture could be used"):
+        Population.from_library(only_pipe, count=3, cache=RetargetCache(disk=False))
