@@ -98,20 +98,18 @@ def cmd_library_show(args) -> int:
 
 
 def cmd_library_timeline(args) -> int:
-    lib = _library(args)
-    rows = lib.timeline(args.subject)
+    from avatars.timeline import format_table, timeline_report, write_html, write_plot
+
+    report = timeline_report(_library(args), args.subject)
     if args.json:
-        _print_json(rows)
-        return 0
-    cols = ["height_m", "arm_span_m", "surface_area_m2", "volume_m3"]
-    print(f"{'capture':<24}" + "".join(f"{c:>18}" for c in cols))
-    for r in rows:
-        if r.get("error"):
-            print(f"{r['capture']:<24}  DAMAGED: {r['error']}")
-            continue
-        cells = "".join(f"{r[c]:>18.4f}" if isinstance(r.get(c), float) else f"{'-':>18}"
-                        for c in cols)
-        print(f"{r['capture']:<24}{cells}")
+        _print_json(report.to_json())
+    else:
+        print(format_table(report))
+    out = sys.stderr if args.json else sys.stdout
+    if args.plot:
+        print(f"wrote plot {write_plot(report, args.plot)}", file=out)
+    if args.html:
+        print(f"wrote page {write_html(report, args.html)}", file=out)
     return 0
 
 
@@ -315,8 +313,12 @@ def build_parser() -> argparse.ArgumentParser:
     s = with_lib(lsub.add_parser("show", help="one subject's captures"))
     s.add_argument("subject")
     s.set_defaults(func=cmd_library_show)
-    s = with_lib(lsub.add_parser("timeline", help="measurements per capture date"))
+    s = with_lib(lsub.add_parser("timeline", help="measurements per capture date, with the "
+                                 "changes since the previous capture"))
     s.add_argument("subject")
+    s.add_argument("--plot", metavar="OUT.png", help="write a matplotlib plot of the timeline")
+    s.add_argument("--html", metavar="OUT.html", help="write a self-contained page: previews, "
+                   "plot and table")
     s.set_defaults(func=cmd_library_timeline)
     s = with_lib(lsub.add_parser("add", help="add a rigged glTF/GLB as a capture"))
     s.add_argument("file")
