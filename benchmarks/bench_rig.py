@@ -10,6 +10,12 @@ process's baseline after imports and mesh loading, and the joint error against t
 MakeHuman joint cubes. Goals: <= 1 s at 13K, <= 10 s and <= 1 GB at 334K, on 2 cores.
 Pinocchio's figures on this kind of machine (REFERENCES.md) are printed beside them.
 
+Then the joint accuracy of the skeleton fit (mean / max distance to the true joints,
+cm, and the fit's wall time) on every MakeHuman body of ``bodies.json``, the body with
+its helper groups, and the project's parametric humans (``capture.subjects``) of
+several heights, shoulder widths and girths; on those the head joint is reported apart
+(a convention: theirs is the canonical 0.88 H at the chin, ours MakeHuman's skull base).
+
 Needs ``../shared/data/makehuman`` (skips with a message when it is absent).
 """
 
@@ -79,6 +85,50 @@ def traced_stages(size: str, method: str, target: int) -> dict:
     return report.stage_peak_mb
 
 
+#: Parametric humans for the accuracy table (``capture.subjects.HumanShape`` fields).
+PARAMETRIC = {
+    "default": {}, "short 1.55 m": {"height": 1.55}, "tall 1.92 m": {"height": 1.92, "chest_girth": 1.06},
+    "broad shoulders": {"shoulder_width": 0.42}, "narrow shoulders": {"height": 1.68, "shoulder_width": 0.32},
+    "slim": {"height": 1.70, "chest_girth": 0.88, "waist_girth": 0.72, "hip_girth": 0.90, "thigh_girth": 0.50,
+             "upper_arm_girth": 0.26},
+    "heavy": {"height": 1.80, "chest_girth": 1.10, "waist_girth": 1.00, "hip_girth": 1.06,
+              "upper_arm_girth": 0.35},
+    "arms 45 degrees": {"arm_angle": 0.7853981633974483},
+}
+
+
+def accuracy() -> list[tuple]:
+    """(body, vertices, mean cm, max cm, worst joint, head cm or None, fit s) per body."""
+    import numpy as np
+
+    from capture.rigging import fit_skeleton, voxelize
+    from capture.rigging import makehuman_truth as mt
+    from capture.subjects import HumanShape, MeshingSettings, parametric_human
+
+    def row(name, v, f, truth, head_apart):
+        grid = voxelize(v, f)
+        t = time.perf_counter()
+        fit = fit_skeleton(grid)
+        dt = time.perf_counter() - t
+        pos = dict(zip(fit.names, fit.positions))
+        err = {j: float(np.linalg.norm(pos[j] - truth[j])) * 100 for j in mt.TRUTH_CUBES}
+        head = err.pop("head") if head_apart else None
+        worst = max(err, key=err.get)
+        return name, len(v), float(np.mean(list(err.values()))), err[worst], worst, head, dt
+
+    rows = []
+    for name in [None, *mt.body_recipes()]:
+        body = mt.truth_body(name)
+        rows.append(row(f"MakeHuman {body.name}", body.vertices, body.faces, body.joints, False))
+    body = mt.truth_body(groups=("body",) + mt.EXTRA_GROUPS)
+    rows.append(row("MakeHuman + helper groups", body.vertices, body.faces, body.joints, False))
+    for name, fields in PARAMETRIC.items():
+        s = parametric_human(HumanShape(**fields), MeshingSettings(voxel=0.012))
+        rows.append(row(f"parametric {name}", s.vertices, s.faces,
+                        dict(zip(s.skeleton.names, s.skeleton.rest_positions)), True))
+    return rows
+
+
 def child(args) -> None:
     out = run_case(args.size, args.method, args.vertices) if args.what == "run" else \
         traced_stages(args.size, args.method, args.vertices)
@@ -143,6 +193,15 @@ def main() -> None:
     print("goals: <= 1 s at 13K; <= 10 s and <= 1 GB at 334K (2 cores)")
     print(f"Pinocchio here: 13K {PINOCCHIO['13k']}; 334K {PINOCCHIO['334k']}; "
           f"joints {PINOCCHIO['joint error']} from the MakeHuman truth")
+    print()
+    print("joint accuracy of the skeleton fit (cm; bound: mean <= 1.5, max <= 4; parametric humans: "
+          "head apart, see the docstring):")
+    head = f"{'body':>34} {'vertices':>9} {'mean':>6} {'max':>6} {'worst':>14} {'head':>6} {'fit s':>6}"
+    print(head)
+    print("-" * len(head))
+    for name, nv, mean, worst_cm, worst, head_cm, dt in accuracy():
+        hd = "" if head_cm is None else f"{head_cm:.2f}"
+        print(f"{name:>34} {nv:>9,} {mean:>6.2f} {worst_cm:>6.2f} {worst:>14} {hd:>6} {dt:>6.2f}")
 
 
 if __name__ == "__main__":

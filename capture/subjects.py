@@ -611,13 +611,23 @@ def _human_body(shape: HumanShape, blend: float) -> _Body:
     fa_len = m["arm_length"] * 0.145 / 0.317
     ang = shape.arm_angle
 
+    # The pelvis and neck joints follow the anatomical convention of the MakeHuman rig
+    # (its joint cubes, the rigger's ground truth): the pelvis joint just above the
+    # centre between the hip joints (MakeHuman: 0.3-1.5 % of the height above them),
+    # the neck joint in the neck 1.7 % of the height below the chin (MakeHuman:
+    # 0.7-2.6 %), not at the top of the torso. hips_y and neck_y above stay the levels
+    # the torso, the spine joints and the skinning capsules are built from.
+    chin_y = h - 0.226 * s                      # bottom of the jaw (the head's parts below)
     J: dict[str, np.ndarray] = {}
-    J["hips"] = np.array([0.0, hips_y, 0.0])
+    J["hips"] = np.array([0.0, leg + 0.008 * h, 0.0])
     J["spine"] = np.array([0.0, spine_y, 0.0])
     J["chest"] = np.array([0.0, chest_y, 0.0])
     J["upperChest"] = np.array([0.0, upper_chest_y, 0.0])
-    J["neck"] = np.array([0.0, neck_y, 0.0])
-    J["head"] = np.array([0.0, head_y, 0.0])
+    J["neck"] = np.array([0.0, chin_y - 0.017 * h, 0.0])
+    # The head joint at the skull base, where MakeHuman's joint-head is (0.909-0.919 H on
+    # its five bodies): 0.36 of the way from the chin to the top (0.917 H), 2 cm behind
+    # the axis. head_y above stays the level the neck capsule is built to.
+    J["head"] = np.array([0.0, chin_y + 0.36 * (h - chin_y), -0.02 * s])
     for side, sg in (("left", 1.0), ("right", -1.0)):
         arm_dir = np.array([sg * math.cos(ang), -math.sin(ang), 0.0])
         J[f"{side}Shoulder"] = np.array([sg * 0.02 * h, 0.81 * h, 0.0])
@@ -703,11 +713,12 @@ def _human_body(shape: HumanShape, blend: float) -> _Body:
         groups += [(blend, arm), (blend * 0.4, hand_prim), (blend * 0.8, leg_prims), (blend * 0.6, foot)]
 
     # -- bone capsules for skinning: (joint, a, b, radius) ---------------------
-    bones = [("hips", J["hips"] - (0, 0.04 * s, 0), J["spine"], hip_a * 0.9),
+    pelvis, neck_base = np.array([0.0, hips_y, 0.0]), np.array([0.0, neck_y, 0.0])
+    bones = [("hips", pelvis - (0, 0.04 * s, 0), J["spine"], hip_a * 0.9),
              ("spine", J["spine"], J["chest"], waist_a * 0.9),
              ("chest", J["chest"], J["upperChest"], chest_a * 0.9),
-             ("upperChest", J["upperChest"], J["neck"] - (0, 0.02 * s, 0), chest_a * 0.85),
-             ("neck", J["neck"], J["head"], neck_r),
+             ("upperChest", J["upperChest"], neck_base - (0, 0.02 * s, 0), chest_a * 0.85),
+             ("neck", neck_base, J["head"], neck_r),
              ("head", J["head"], np.array([0.0, h, 0.0]), head_r[0])]
     for side in ("left", "right"):
         hand_tip = J[f"{side}Hand"] + 0.108 * h * (J[f"{side}Hand"] - J[f"{side}LowerArm"]) / fa_len

@@ -19,11 +19,6 @@ from motions import forward_kinematics, quat
 
 MEAN_BOUND = 0.015          # metres, mean over the 15 true joints
 MAX_BOUND = 0.04
-#: The tall, maximally muscular and heavy male misses the mean bound (1.8 cm): his hip
-#: centres sit closer to the crotch (3.6 % of the height, the others 4.6-4.9 %), his
-#: deltoids and trapezius pull the arm's medial curve 2 cm off the shoulder joint.
-#: Recorded as a known limit, still bounded.
-MEAN_BOUND_EXTREME = 0.02
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +69,7 @@ def test_joints_of_makehuman_bodies(mh_root, name):
     body = mt.truth_body(name, root=mh_root)
     avatar, report = rig_mesh(body.vertices, body.faces)
     assert report.confidence >= 0.75
-    bound = MEAN_BOUND_EXTREME if name == "tall_muscular_male" else MEAN_BOUND
-    assert_within_bounds(joint_errors(avatar, body.joints), body.name, bound)
+    assert_within_bounds(joint_errors(avatar, body.joints), body.name)
 
 
 def test_body_with_eyes_teeth_hair_and_other_components(mh_root):

@@ -91,9 +91,9 @@ def test_parametric_human_has_the_requested_height(height):
     s = parametric_human(HumanShape(height=height), MeshingSettings(voxel=0.015))
     assert s.height == pytest.approx(height, abs=0.01)
     assert s.vertices[:, 1].min() == pytest.approx(0.0, abs=1e-9)
-    # its skeleton scales with it: head joint at 0.88 of the height (canonical proportions)
+    # its skeleton scales with it: head joint at the skull base, 0.917 of the height
     head = s.skeleton.rest_positions[s.skeleton.index["head"]]
-    assert head[1] == pytest.approx(0.88 * height, abs=0.01)
+    assert head[1] == pytest.approx(0.917 * height, abs=0.01)
 
 
 def test_skeleton_is_the_canonical_one_and_lies_inside_the_surface(human):

@@ -10,19 +10,31 @@ of the limb it belongs to:
    over 3-D connected components), raised to where the midline first cuts deep into
    the pelvis when the thighs touch below it. Each leg's centre line is the centroid
    of its horizontal cross-sections: the ankle and knee sit on it at anatomical
-   heights, the hip joint at the thigh's centroid just below the crotch.
+   heights, the hip joint at the thigh's centroid just below the crotch; the depths
+   of hip and knee joints are fixed shares of the pelvis' and the knee's sections
+   from the back (a centroid is pulled forward by the thigh's front muscles, back by
+   the calf and hamstrings).
 2. **Arms.** Fingertips are the points of the upper body farthest from the chest along
    the volume (geodesic distance, Dijkstra on the 26-connected voxel graph). From each
    fingertip, level sets of the geodesic distance cut the arm into cross-sections
    perpendicular to it whatever the pose (T, A, arms down): their centroids are the
    arm's medial curve and their sizes its cross-section profile. The wrist is where
-   the profile narrows from palm to wrist, the arm meets the torso where the profile
-   doubles within 4 % of the height, the elbow is the bend of the medial curve
-   (continuous two-segment fit) averaged with the anatomical ratio, or the ratio alone
-   for a straight arm; the shoulder lies on the upper arm's axis at the junction.
+   the profile narrows from palm (and thumb) to wrist, or the hand's length from the
+   fingertip for a hand without that narrowing; the arm meets the torso where the
+   profile doubles within 4 % of the height. The upper arm's axis is the line through
+   its own sections, placed between the silhouette's edges nearer the outer one (the
+   humerus lies nearer the deltoid's side than the muscle bulk). The shoulder joint is
+   on that axis at the centre of the deltoid cap, where the outer contour of the
+   frontal silhouette curves in over the shoulder: that works for an arm hanging
+   against the chest (it merges with the torso far below the shoulder) and a heavy
+   deltoid or latissimus alike; a T-pose, whose contour runs on into the trapezius,
+   falls back to the junction. The elbow is the bend of the medial curve (continuous
+   two-segment fit) weighed with the anatomical ratio, or the ratio alone for a
+   straight arm, its depth behind the middle of the arm's section.
 3. **Neck and head.** Horizontal cross-sections of the head-neck column give the chin
    (where the face's front edge recedes most), the narrowest neck and the shoulder
-   line; the head joint sits a fixed share of the head's height above the chin.
+   line; the neck joint is averaged from those, a fixed depth behind the throat; the
+   head joint (skull base) sits a fixed share of the head's height above the chin.
 4. **Spine** joints divide the torso's centre line between hips and neck.
 
 Each step scores how much it trusts what it found; the fit's confidence is the
@@ -67,27 +79,54 @@ class FitSettings:
 
     The proportions start from anatomical tables (Winter's segment lengths, the
     canonical humanoid) and were adjusted on the MakeHuman base body and its four
-    bodies.json variants (the joint cubes), the only anatomical ground truth here;
-    they are a prior for the placement along each limb, the limb's own medial curve
-    decides the rest.
+    bodies.json variants (the joint cubes), the only anatomical ground truth here,
+    and checked on the parametric human of ``capture.subjects``; they are a prior for
+    the placement along each limb, the limb's own shape decides the rest.
 
     min_confidence: below this the fit raises :class:`RigError`.
     ankle_height: ankle joint above the sole (Winter: malleolus 0.039 H).
     knee_height, knee_ratio, knee_blend: the knee is ``knee_blend`` of the way from
         "``knee_height`` above the sole" to "``knee_ratio`` of the way from ankle to
         hip joint" (thigh and shank are about equally long).
+    knee_depth_fraction: knee joint depth, as a fraction of the leg's section from
+        back to front at the knee (hamstrings and calf behind it outweigh the patella).
     hip_above_crotch: hip joint centres above the crotch.
     hip_depth_fraction: hip joint depth, as a fraction of the pelvis section from
         back to front at the hip height.
     pelvis_above_hips: the hips (pelvis) joint above the hip joint centres.
+    hand_length: wrist to fingertip (Winter 0.108 H), for a hand whose section does
+        not narrow to the wrist (no thumb standing out: a mitten, a fist).
+    wrist_narrowing: the palm-to-wrist narrowing (wrist section over palm section)
+        below which the narrowing marks the wrist.
     elbow_ratio: elbow position from the shoulder towards the wrist along the arm.
+    straight_elbow_ratio: the same for a straight arm, where the proportion is the
+        only cue: the canonical humanoid's upper arm over upper arm plus forearm
+        (0.172 / (0.172 + 0.145), after Winter's 0.186 / 0.146).
     elbow_blend: weight of the medial curve's bend against the ratio for a bent arm.
     elbow_min_bend: degrees of bend below which an arm counts as straight.
-    shoulder_beyond_junction: the shoulder joint lies on the upper arm's axis this far
+    elbow_depth_fraction: elbow joint depth, as a fraction of the arm's section from
+        back to front (the trochlea lies behind the flexors).
+    arm_section_growth: upper-arm sections larger than this times the lower upper
+        arm's already reach into the armpit and are left out of its axis.
+    arm_outer_fraction: the humerus's axis lies this fraction of the upper arm's
+        width in from its outer edge (frontal silhouette); None keeps the centroids.
+    shoulder_cap_drop, shoulder_cap_depth: the shoulder joint lies on the upper arm's
+        axis ``shoulder_cap_depth`` cap radii before the point where the outer contour
+        has curved in to ``shoulder_cap_drop`` of its distance from the axis (the
+        deltoid cap round the humeral head).
+    shoulder_cap_max: a cap wider than this many half-widths of the free upper arm is
+        not the deltoid's (past a raised arm the contour runs up the neck and head).
+    shoulder_beyond_junction: without such a cap (a T-pose, the contour running on
+        into the trapezius), the shoulder joint lies on the upper arm's axis this far
         past the point where the arm's cross-sections meet the torso.
+    shoulder_front_depth, shoulder_front_blend: the shoulder joint's depth is the mean,
+        weighted ``shoulder_front_blend``, of "``shoulder_front_depth`` behind the front
+        of the shoulder" and the upper arm's section centroids.
     head_fraction: head joint (skull base) between the chin and the top of the head.
     head_depth_fraction: its depth, as a fraction of the head section back to front.
-    neck_below_chin: neck joint (base of the neck) below the chin.
+    neck_below_chin, neck_below_narrowest: neck joint below the chin, and below the
+        narrowest neck section (two of its estimates, averaged).
+    neck_behind_throat: the neck joint's depth behind the front of the neck.
     spine_fractions: spine, chest, upperChest between hips and neck.
     """
 
@@ -96,16 +135,30 @@ class FitSettings:
     knee_height: float = 0.283
     knee_ratio: float = 0.50
     knee_blend: float = 0.5
+    knee_depth_fraction: float = 0.52
     hip_above_crotch: float = 0.045
     pelvis_above_hips: float = 0.006
     hip_depth_fraction: float = 0.44
+    hand_length: float = 0.108
+    wrist_narrowing: float = 0.8
     elbow_ratio: float = 0.48
-    elbow_blend: float = 0.5
+    straight_elbow_ratio: float = 0.543
+    elbow_blend: float = 0.3
     elbow_min_bend: float = 20.0
+    elbow_depth_fraction: float = 0.4
+    arm_section_growth: float = 1.3
+    arm_outer_fraction: float | None = 0.45
+    shoulder_cap_drop: float = 0.8
+    shoulder_cap_depth: float = 0.6
+    shoulder_cap_max: float = 2.5
     shoulder_beyond_junction: float = 0.008
+    shoulder_front_depth: float = 0.034
+    shoulder_front_blend: float = 0.5
     head_fraction: float = 0.352
     head_depth_fraction: float = 0.32
     neck_below_chin: float = 0.017
+    neck_below_narrowest: float = 0.011
+    neck_behind_throat: float = 0.038
     spine_fractions: tuple[float, float, float] = (0.09, 0.40, 0.70)
 
 
@@ -324,6 +377,13 @@ def _fit_leg(grid, mask, floor, H, crotch, s: FitSettings, side: str, out: dict,
     yk_height = floor + s.knee_height * H
     yk = s.knee_blend * yk_ratio + (1 - s.knee_blend) * yk_height
     knee_xz = _interp_rows(y, yk, ndimage.uniform_filter1d(c, 3, axis=0))
+    # Knee depth: a share of the leg's section from the back (the hamstrings and calf
+    # behind the joint outweigh the patella in front; the centroid lies behind it).
+    jk = int(np.clip(np.searchsorted(ys, yk), 0, len(ys) - 1))
+    kk = np.flatnonzero(mask[:, jk, :].any(axis=0))
+    if len(kk):
+        z0, z1 = zs[kk[0]] - grid.size / 2, zs[kk[-1]] + grid.size / 2
+        knee_xz[1] = z0 + s.knee_depth_fraction * (z1 - z0)
     out[f"{side}Foot"] = np.array([ankle_xz[0], ya, ankle_xz[1]])
     out[f"{side}LowerLeg"] = np.array([knee_xz[0], yk, knee_xz[1]])
     out[f"{side}UpperLeg"] = np.array([hip_xz[0], yh, hip_xz[1]])
@@ -351,13 +411,116 @@ def _arm_bands(g: VoxelGraph, tip: int, bw: float, max_d: float):
     P = g.points[ok]
     cnt = np.bincount(band, minlength=nb).astype(np.float64)
     cen = np.stack([np.bincount(band, P[:, k], nb) for k in range(3)], 1) / np.maximum(cnt, 1)[:, None]
-    return cnt, cen
+    zr = np.stack([np.full(nb, np.inf), np.full(nb, -np.inf)], 1)
+    np.minimum.at(zr[:, 0], band, P[:, 2])
+    np.maximum.at(zr[:, 1], band, P[:, 2])
+    return cnt, cen, zr
+
+
+def _outer_profile(sil: np.ndarray, origin: np.ndarray, h: float, p0: np.ndarray, u: np.ndarray,
+                   n: np.ndarray, ts: np.ndarray, max_o: float) -> np.ndarray:
+    """Distance ``o(t)`` along ``n`` from the points ``p0 + u t`` of a line (2-D, the
+    frontal plane) to the edge of the silhouette ``sil`` (nx, ny); 0 where the point
+    itself is outside, ``max_o`` where no edge is that near."""
+    ks = (np.arange(max(int(max_o / (0.5 * h)), 1)) + 1) * 0.5 * h
+    pts = p0[None, None, :] + ts[:, None, None] * u[None, None, :] + ks[None, :, None] * n[None, None, :]
+    ij = np.floor((pts - origin[None, None, :2]) / h).astype(np.int64)
+    for k in range(2):
+        np.clip(ij[..., k], 0, sil.shape[k] - 1, out=ij[..., k])
+    inside = sil[ij[..., 0], ij[..., 1]]
+    o = np.where(inside.all(axis=1), max_o, ks[np.argmax(~inside, axis=1)] - 0.25 * h)
+    c = np.floor((p0[None, :] + ts[:, None] * u[None, :] - origin[None, :2]) / h).astype(np.int64)
+    on = sil[np.clip(c[:, 0], 0, sil.shape[0] - 1), np.clip(c[:, 1], 0, sil.shape[1] - 1)]
+    return np.where(on, o, 0.0)
+
+
+def _normal(u: np.ndarray, side: str) -> np.ndarray:
+    """The unit normal of the 2-D direction ``u`` on the arm's outer side: upwards, or
+    away from the body for an arm hanging straight down."""
+    n = np.array([u[1], -u[0]])
+    if n[1] < 0 or (abs(n[1]) < 1e-9 and n[0] * (1.0 if side == "left" else -1.0) < 0):
+        n = -n
+    return n
+
+
+def _outer_axis(sil, origin, h, tt, a0, a1, side, fraction):
+    """The upper arm's axis in the frontal plane, re-placed between its silhouette's
+    edges: ``fraction`` of the arm's width from the outer edge (the humerus lies nearer
+    the deltoid's side than the centroid does, the bulk of the biceps, triceps and
+    coracobrachialis being on the inner side). Sections whose inner edge is not free
+    (the arm against the torso) keep the centroid line."""
+    L1 = float(np.linalg.norm(a1[:2]))
+    if L1 < 1e-9 or len(tt) < 3:
+        return a0, a1
+    u = a1[:2] / L1
+    n = _normal(u, side)
+    base = a0[None, :2] + tt[:, None] * a1[None, :2]
+    reach = 0.25                                    # metres: wider than any arm
+    o = _outer_profile(sil, origin, h, base[0], u, n, (tt - tt[0]) * L1, reach)
+    i = _outer_profile(sil, origin, h, base[0], u, -n, (tt - tt[0]) * L1, reach)
+    ok = (o > 0) & (i > 0) & (o < reach) & (i < reach) & (i < 2.0 * o) & (o < 2.0 * i)
+    if ok.sum() < 3:
+        return a0, a1
+    shift = (o - fraction * (o + i))[ok]
+    xy = base[ok] + shift[:, None] * n[None, :]
+    b0, b1 = _line_fit(tt[ok], xy)
+    return np.array([b0[0], b0[1], a0[2]]), np.array([b1[0], b1[1], a1[2]])
+
+
+def _shoulder_cap(sil, origin, h, a0, a1, t_lo, t_hi, side, s: FitSettings):
+    """The shoulder joint's parameter on the upper arm's axis line ``a0 + a1 t`` from
+    the outer contour of the frontal silhouette (None when no cap is found).
+
+    Along the free upper arm the contour on the arm's outer side (the side away from
+    the torso, upwards for a raised arm) runs parallel to the axis at the arm's
+    half-width; over the shoulder it curves in, round the deltoid cap, whose centre of
+    curvature is the head of the humerus. The joint lies ``shoulder_cap_depth`` cap
+    radii (the contour's largest distance from the axis) before the point where the
+    contour has fallen to ``shoulder_cap_drop`` of that distance. The contour does not
+    depend on where the arm's cross-sections meet the torso: an arm hanging against
+    the chest merges with it far below the shoulder, a heavy deltoid or latissimus
+    pulls the sections' centroids off the joint."""
+    L1 = float(np.linalg.norm(a1[:2]))
+    if L1 < 1e-9:
+        return None
+    u = a1[:2] / L1
+    n = _normal(u, side)
+    ts = np.arange(t_lo, t_hi, 0.5 * h)
+    if len(ts) < 8:
+        return None
+    o = ndimage.uniform_filter1d(_outer_profile(sil, origin, h, a0[:2], u, n, ts * L1, 0.25 * (t_hi - t_lo)),
+                                 3)
+    run = np.maximum.accumulate(o)
+    low = o < s.shoulder_cap_drop * run
+    drop = np.flatnonzero(low[:-2] & low[1:-1] & low[2:])
+    if len(drop) == 0 or drop[0] == 0:
+        return None
+    j = int(drop[0])
+    cap = float(run[j])
+    # A deltoid cap is at most a few times the free arm's half-width: a larger one is
+    # the trapezius, neck and head seen past a raised arm's shoulder.
+    free = float(np.median(o[:max(j // 3, 1)]))
+    if cap > s.shoulder_cap_max * max(free, h):
+        return None
+    o0, o1 = o[j - 1], o[j]
+    f = float(np.clip((s.shoulder_cap_drop * cap - o0) / (o1 - o0), 0.0, 1.0)) if o1 != o0 else 0.0
+    t_drop = ts[j - 1] + f * (ts[j] - ts[j - 1])
+    return t_drop - s.shoulder_cap_depth * cap / L1, cap
+
+
+def _front_of(solid: np.ndarray, origin: np.ndarray, h: float, xy) -> float | None:
+    """The largest z of the volume in the column through (x, y), or None if empty."""
+    i, j = (int(np.floor((xy[k] - origin[k]) / h)) for k in range(2))
+    if not (0 <= i < solid.shape[0] and 0 <= j < solid.shape[1]):
+        return None
+    kk = np.flatnonzero(solid[i, j])
+    return None if len(kk) == 0 else float(origin[2] + (kk[-1] + 1.0) * h)
 
 
 def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: dict, marks: dict,
-             checks: dict, h: float):
+             checks: dict, h: float, sil: np.ndarray, solid: np.ndarray, origin: np.ndarray):
     bw = h
-    cnt, cen = _arm_bands(g, tip, bw, 0.75 * H)
+    cnt, cen, zr = _arm_bands(g, tip, bw, 0.75 * H)
     t = (np.arange(len(cnt)) + 0.5) * bw           # geodesic distance of each band
     nb = len(cnt)
     valid = cnt > 0
@@ -365,15 +528,32 @@ def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: 
     def band(dist):
         return int(np.clip(round(dist / bw), 0, nb - 1))
 
-    # Wrist: where the cross-section narrows from the palm to the wrist.
+    # Wrist: where the cross-section narrows from the palm (with the thumb) to the
+    # wrist; a hand no wider there than its wrist (a mitten) gives no such cue, and the
+    # wrist is then the hand's length (Winter: 0.108 H) from the fingertip.
     b_palm0, b_palm1 = band(0.03 * H), band(0.12 * H)
     palm = b_palm0 + int(np.argmax(cnt[b_palm0:b_palm1 + 1]))
     b_w1 = band(0.17 * H)
     seg = cnt[palm:b_w1 + 1]
     cmin = seg.min()
-    thresh = cmin + 0.1 * (cnt[palm] - cmin)
-    wrist_b = palm + int(np.argmax(seg <= thresh))
-    wrist_t = t[wrist_b] + 0.003 * H
+    smooth = ndimage.uniform_filter1d(cen, 3, axis=0)
+    if cmin <= s.wrist_narrowing * cnt[palm]:
+        thresh = cmin + 0.1 * (cnt[palm] - cmin)
+        wrist_b = palm + int(np.argmax(seg <= thresh))
+        wrist_t = t[wrist_b] + 0.003 * H
+    else:
+        # The hand's length in a straight line from the fingertip (geodesic distances
+        # on the voxel graph run a few per cent long).
+        reach = np.linalg.norm(smooth - g.points[tip], axis=1)
+        ok_b = np.flatnonzero(valid & (reach >= s.hand_length * H))
+        wrist_b = int(ok_b[0]) if len(ok_b) else band(s.hand_length * H)
+        if wrist_b > 0 and reach[wrist_b] > reach[wrist_b - 1]:
+            f = (s.hand_length * H - reach[wrist_b - 1]) / (reach[wrist_b] - reach[wrist_b - 1])
+            wrist_t = t[wrist_b - 1] + float(np.clip(f, 0.0, 1.0)) * bw
+        else:
+            wrist_t = t[wrist_b]
+    checks[f"{side}_wrist"] = 1.0 if cmin <= s.wrist_narrowing * cnt[palm] else 0.8
+    marks[f"{side}_wrist_narrowing"] = float(cmin / max(cnt[palm], 1.0))
     # Junction with the torso: the profile jumps above the arm's own cross-section.
     # The arm itself thickens slowly towards the shoulder; at the junction the level
     # sets start to cut the torso and their size doubles within 0.04 H.
@@ -387,44 +567,88 @@ def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: 
     checks[f"{side}_arm_junction"] = 1.0 if junction_b is not None else 0.0
     if junction_b is None:
         junction_b = band(0.40 * H)
-    arm_len = t[junction_b]
-    checks[f"{side}_arm_length"] = min(_score(arm_len / H, 0.30, 0.18), _score(arm_len / H, 0.45, 0.6))
-    smooth = ndimage.uniform_filter1d(cen, 3, axis=0)
+    t_j = t[junction_b]
     wrist = _interp_rows(t[valid], wrist_t, smooth[valid])
+
+    def shoulder_t(ua):
+        """The shoulder's parameter along the geodesic curve, and the upper arm's line
+        (through the band centroids ``ua``): the outer contour's cap where it is found
+        beyond the junction, else just past the junction."""
+        a0, a1 = _line_fit(t[ua], cen[ua])
+        if s.arm_outer_fraction is not None:
+            a0, a1 = _outer_axis(sil, origin, h, t[ua], a0, a1, side, s.arm_outer_fraction)
+        t_junc = t_j + s.shoulder_beyond_junction * H
+        cap = _shoulder_cap(sil, origin, h, a0, a1, t[ua[0]], t_j + 0.25 * H, side, s)
+        if cap is None or cap[0] < t_junc - 0.03 * H:
+            return t_junc, a0, a1, None
+        return cap[0], a0, a1, cap[1]
+
+    # A first upper-arm line from the sections below the junction, for the shoulder.
+    lo_b = wrist_b + int(0.65 * (junction_b - wrist_b))
+    ua0 = np.arange(lo_b, junction_b)
+    ua0 = ua0[valid[ua0]]
+    if len(ua0) < 3:
+        ua0 = np.arange(max(junction_b - 4, 0), junction_b + 1)
+    sh_t = shoulder_t(ua0)[0]
     # Elbow: the bend of the medial curve between wrist and junction.
-    lo, hi = wrist_b + 2, junction_b - 2
+    lo, hi = wrist_b + 2, min(junction_b, band(sh_t)) - 2
     idx = np.arange(lo, hi + 1)
     idx = idx[valid[idx]]
     kink = _kink_fit(t[idx], cen[idx], margin=max(3, len(idx) // 6)) if len(idx) >= 10 else None
     # The anatomical ratio along the curve between shoulder and wrist; where the arm
-    # is bent, the average of the bend and the ratio (two independent estimates: the
-    # bend of the centroid curve is pulled by muscle bulk).
-    sh_t = t[junction_b] + s.shoulder_beyond_junction * H
-    ratio_t = sh_t - s.elbow_ratio * (sh_t - wrist_t)
-    by_ratio = _interp_rows(t[valid], ratio_t, smooth[valid])
+    # is bent, a weighted mean of the bend and the ratio (two independent estimates;
+    # the bend of the centroid curve is pulled by the bulk of the biceps and forearm
+    # flexors, so it weighs less). A straight arm has no other cue than the proportion
+    # of the upper arm to the forearm.
     angle = kink[2] if kink is not None else 0.0
-    if kink is not None and angle >= s.elbow_min_bend:
+    bent = kink is not None and angle >= s.elbow_min_bend
+    ratio = s.elbow_ratio if bent else s.straight_elbow_ratio
+    ratio_t = sh_t - ratio * (sh_t - wrist_t)
+    by_ratio = _interp_rows(t[valid], ratio_t, smooth[valid])
+    if bent:
         w = s.elbow_blend
         elbow = w * kink[1] + (1 - w) * by_ratio
         eb = band(w * kink[0] + (1 - w) * ratio_t)
     else:
         elbow = by_ratio
         eb = band(ratio_t)
+    # Depth: the elbow's axis (trochlea, capitulum) lies behind the middle of the arm,
+    # the flexors in front of it; a fixed share of the section's depth from its back.
+    near = np.arange(max(eb - 1, 0), min(eb + 2, nb))
+    near = near[valid[near]]
+    if len(near):
+        z0, z1 = float(zr[near, 0].min()) - h / 2, float(zr[near, 1].max()) + h / 2
+        elbow[2] = z0 + s.elbow_depth_fraction * (z1 - z0)
     ua = np.arange(eb + 2, junction_b)
     ua = ua[valid[ua]]
+    if len(ua) >= 6:
+        # Only the arm's own sections: not those already reaching into the armpit.
+        base_cnt = np.median(cnt[ua[:len(ua) // 2]])
+        ua = ua[cnt[ua] <= s.arm_section_growth * base_cnt]
     if len(ua) < 3:
         ua = np.arange(max(eb - 1, 0), junction_b + 1)
-    a0, a1 = _line_fit(t[ua], cen[ua])
-    shoulder = a0 + a1 * (t[junction_b] + s.shoulder_beyond_junction * H)
-    # Depth from the upper arm's own sections (the line's slope in z is unreliable
-    # where a muscular arm blends into the torso).
-    shoulder[2] = float(np.median(cen[ua, 2]))
+    sh_t, a0, a1, cap = shoulder_t(ua)
+    shoulder = a0 + a1 * sh_t
+    # Depth: the front of the shoulder lies a nearly constant depth in front of the
+    # joint (the anterior deltoid over the humeral head); behind it a muscular back
+    # (latissimus, teres, trapezius) or the arm's own sections pull a centroid off.
+    # The line's slope in z is unreliable where a muscular arm blends into the torso.
+    z_sections = float(np.median(cen[ua, 2]))
+    front = _front_of(solid, origin, h, shoulder[:2])
+    if front is not None:
+        shoulder[2] = s.shoulder_front_blend * (front - s.shoulder_front_depth * H) + \
+            (1 - s.shoulder_front_blend) * z_sections
+    else:
+        shoulder[2] = z_sections
+    arm_len = sh_t
+    checks[f"{side}_arm_length"] = min(_score(arm_len / H, 0.30, 0.18), _score(arm_len / H, 0.47, 0.6))
     out[f"{side}Hand"] = wrist
     out[f"{side}LowerArm"] = elbow
     out[f"{side}UpperArm"] = shoulder
     marks[f"{side}_fingertip"] = g.points[tip]
     marks[f"{side}_arm_junction"] = cen[junction_b]
     marks[f"{side}_elbow_bend_deg"] = float(angle)
+    marks[f"{side}_shoulder_cap"] = float(cap) if cap is not None else 0.0
     marks[f"{side}_bands"] = [int(wrist_b), int(eb), int(junction_b), int(palm)]
 
 
@@ -503,9 +727,10 @@ def _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s: FitSettings
     amin = area[sel].min()
     k_neck = int(np.round(np.median(sel[area[sel] <= amin * 1.06])))
     neck_min_y = y[k_neck]
-    # Neck base: below the chin; where a shoulder line (the section widening to 2.5
-    # neck widths) is found, halfway between it and the narrowest neck as well.
-    estimates = [chin - s.neck_below_chin * H]
+    # Neck joint: the mean of "below the chin", "below the narrowest neck" and, where
+    # a shoulder line (the section widening to 2.5 neck widths) is found, "halfway
+    # between it and the narrowest neck".
+    estimates = [chin - s.neck_below_chin * H, neck_min_y - s.neck_below_narrowest * H]
     below = np.flatnonzero(ok & (y < neck_min_y) & (width > 2.5 * width[k_neck]))
     if len(below):
         shoulder_top = y[below.max()] + h / 2
@@ -514,11 +739,11 @@ def _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s: FitSettings
         marks["shoulder_line"] = [x_mid, shoulder_top, z_mid]
     neck_y = float(np.mean(estimates))
     head_y = chin + s.head_fraction * head_h
-    cz_f = np.nan_to_num(cz, nan=z_mid)
-    # Neck depth: between the section's centroid (pulled back by a heavy trapezius)
-    # and a fixed depth behind its front edge (the throat).
+    # Neck depth: a fixed depth behind the throat (the cervical spine lies in the back
+    # half of the neck, behind the larynx and trachea); the section's centroid would be
+    # pulled back by a heavy trapezius or hair.
     zmax_f = np.nan_to_num(zmax, nan=z_mid)
-    neck_z = 0.5 * (np.interp(neck_y, y, cz_f) - 0.006 * H) + 0.5 * (np.interp(neck_y, y, zmax_f) - 0.035 * H)
+    neck_z = np.interp(neck_y, y, zmax_f) - s.neck_behind_throat * H
     kh = int(np.argmin(np.abs(y - head_y)))
     head_z = zmin[kh] + s.head_depth_fraction * (zmax[kh] - zmin[kh])
     out["neck"] = np.array([x_mid, neck_y, neck_z])
@@ -577,13 +802,14 @@ def fit_skeleton(grid: VoxelGrid, settings: FitSettings = FitSettings()) -> Skel
     root = int(near[np.argmin(np.linalg.norm(g.points[near] - centre, axis=1))])
     z_mid = float(g.points[root, 2])
     d0 = g.geodesic(root)
+    sil = solid.any(axis=2)                         # the frontal silhouette
     lateral = np.abs(g.points[:, 0] - x_mid) > 0.08 * H
     for side, sign in (("left", 1.0), ("right", -1.0)):
         cand = np.flatnonzero(lateral & (np.sign(g.points[:, 0] - x_mid) == sign) & np.isfinite(d0))
         if len(cand) == 0:
             raise RigError(f"no {side} arm: nothing lateral of the torso on the {side}", 0.0, checks)
         tip = int(cand[np.argmax(d0[cand])])
-        _fit_arm(g, tip, H, s, side, out, marks, checks, h)
+        _fit_arm(g, tip, H, s, side, out, marks, checks, h, sil, solid, grid.origin)
     shoulder_y = 0.5 * (out["leftUpperArm"][1] + out["rightUpperArm"][1])
     _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s, out, marks, checks)
 
