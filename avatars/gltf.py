@@ -36,7 +36,7 @@ from motions import Clip, Skeleton, quat
 from motions.skeleton import sanitize_name
 
 from .avatar import Avatar
-from .mesh import INFLUENCES, WEIGHT_SUM_TOLERANCE, SkinnedMesh, normalize_weights
+from .mesh import INFLUENCES, WEIGHT_SUM_TOLERANCE, SkinnedMesh, normalize_weights, vertex_normals
 
 GENERATOR = "rapid-avatar"
 EXTRAS_KEY = "rapid_avatar"
@@ -713,23 +713,13 @@ def _read_primitives(d: _Doc, gmesh: gl.Mesh):
 
     verts = np.concatenate([p[0] for p in parts])
     faces = np.concatenate([p[2] + o for p, o in zip(parts, offsets)])
-    normals = cat(1, lambda p: _normals_of(p[0], p[2]))
+    normals = cat(1, lambda p: vertex_normals(p[0], p[2]))
     colors = cat(3, lambda p: np.full((len(p[0]), 4), 255, np.uint8))
     uv = cat(4, lambda p: np.zeros((len(p[0]), 2), np.float32))
     width = max(p[5].shape[1] for p in parts)
     jts = np.concatenate([np.pad(p[5], ((0, 0), (0, width - p[5].shape[1]))) for p in parts])
     wts = np.concatenate([np.pad(p[6], ((0, 0), (0, width - p[6].shape[1]))) for p in parts])
     return verts, normals, faces, colors, uv, jts, wts
-
-
-def _normals_of(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    tri = v[f]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    acc = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(acc, f[:, k], fn)
-    length = np.linalg.norm(acc, axis=1, keepdims=True)
-    return np.where(length > 1e-20, acc / np.maximum(length, 1e-20), (0.0, 1.0, 0.0))
 
 
 def _read_material(d: _Doc, gmesh: gl.Mesh):

@@ -18,6 +18,22 @@ class MeshError(ValueError):
     """A skinned mesh's arrays are inconsistent (shape, index range, weights, NaN)."""
 
 
+def vertex_normals(vertices, faces) -> np.ndarray:
+    """(V, 3) float64 area-weighted unit vertex normals (+Y for vertices in no face)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    faces = np.asarray(faces)
+    tri = v[faces]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    acc = np.zeros_like(v)
+    for k in range(3):
+        for c in range(3):
+            acc[:, c] += np.bincount(faces[:, k], weights=fn[:, c], minlength=len(v))
+    n = np.linalg.norm(acc, axis=1)
+    acc[n < 1e-20] = (0.0, 1.0, 0.0)
+    n[n < 1e-20] = 1.0
+    return acc / n[:, None]
+
+
 def normalize_weights(joints, weights) -> tuple[np.ndarray, np.ndarray]:
     """Influences ready for :class:`SkinnedMesh` and glTF: weights ``(V, 4)`` rescaled to
     sum to exactly 1 in float32, sorted largest first, unused slots pointing at joint 0
@@ -181,16 +197,7 @@ class SkinnedMesh:
         summed per vertex (vertices in no face get +Y)."""
         if self.normals is not None:
             return self.normals
-        v = self.vertices.astype(np.float64)
-        tri = v[self.faces]
-        fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        acc = np.zeros_like(v)
-        for k in range(3):
-            np.add.at(acc, self.faces[:, k], fn)
-        length = np.linalg.norm(acc, axis=1)
-        acc[length < 1e-20] = (0.0, 1.0, 0.0)
-        length[length < 1e-20] = 1.0
-        return frozen((acc / length[:, None]).astype(np.float32))
+        return frozen(vertex_normals(self.vertices, self.faces).astype(np.float32))
 
     @cached_property
     def bounds(self) -> np.ndarray:

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from avatars.mesh import vertex_normals
 from motions import Skeleton, forward_kinematics, quat
 from motions.humanoid import CANONICAL_BONES
 
@@ -298,21 +299,6 @@ class Subject:
 
         v = self.vertices if pose is None else self.posed_vertices(pose)
         return trimesh.Trimesh(v, self.faces, vertex_colors=self.colors, process=False, validate=False)
-
-
-def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(V, 3) area-weighted unit vertex normals (+Y for vertices in no face)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    tri = v[faces]
-    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    acc = np.zeros_like(v)
-    for k in range(3):
-        for c in range(3):
-            acc[:, c] += np.bincount(faces[:, k], weights=fn[:, c], minlength=len(v))
-    n = np.linalg.norm(acc, axis=1)
-    acc[n < 1e-20] = (0.0, 1.0, 0.0)
-    n[n < 1e-20] = 1.0
-    return acc / n[:, None]
 
 
 def key_poses(subject: Subject, seed: int = 0, settings: PerturbationSettings = PerturbationSettings(),
