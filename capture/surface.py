@@ -1,0 +1,618 @@
+"""One watertight, coloured mesh from the aligned key-pose scans (issue 5 item 8).
+
+:func:`build_mesh` takes the registered scans as :class:`ViewPoints` (world points,
+outward normals, colours with a reliability weight, the camera they were seen from):
+
+1. **Merge** all views into one oriented point cloud, thinned on a ``point_spacing``
+   voxel grid (Open3D averages points and normals per voxel). Where the subject stands
+   on the floor (y = 0) nobody sees the soles: points near the floor give each foot's
+   footprint and a flat sole of points at y = 0 facing down closes it (``sole``).
+2. **Poisson** surface reconstruction (Open3D ``create_from_point_cloud_poisson``, octree
+   depth 9 by default), then **density trimming**: vertices whose Poisson density is in
+   the lowest ``trim_quantile`` *and* that lie farther than ``trim_distance`` from every
+   input point are the surface Poisson invented where there was no data (bulges); they
+   go, and the holes they leave are closed again with flat fans (trimesh). Vertices below
+   the floor are moved up onto it (the crop keeps the surface closed). Poisson's marching
+   cubes makes a few non-manifold edges where two sheets nearly touch (a hand at the
+   hip): the faces around them go too, every hole left is closed the same way, and only
+   the largest connected component is kept.
+3. **Watertightness** is checked by counting edges (every edge in exactly two faces, in
+   opposite directions) and reported with the Euler characteristic.
+4. **Colour**: each view's colour is first eroded at its silhouette and depth edges (the
+   weight ramps from 0 at the edge to 1 ``color_erode_px`` pixels inside: colour there
+   mixes foreground and background). Every vertex then blends the colours of the scan
+   points near it (within ``color_max_distance``, normals agreeing) from all views,
+   weighted by the view's reliability, the cosine of its viewing angle to the power
+   ``color_angle_power``, the inverse square of its range and a Gaussian of the distance.
+   Vertices that no view saw are filled in by harmonic interpolation on the mesh: with
+   the cotangent Laplacian L (scipy.sparse), ``L_uu c_u = -L_uk c_k`` (REFERENCES.md,
+   "Poisson texture blending": zero gradient where nothing was seen).
+
+:func:`surface_distance` measures a reconstruction against a ground-truth mesh after a
+rigid best-fit (point-to-plane ICP), the figure the tests and the benchmark report.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage, sparse
+from scipy.sparse.linalg import splu
+from scipy.spatial import cKDTree
+
+from .scan import RangeScan, apparent_contour
+
+
+class SurfaceError(ValueError):
+    """The aligned scans cannot be turned into a mesh (too few points, Poisson failed)."""
+
+
+@dataclass(frozen=True)
+class SurfaceSettings:
+    """How the mesh is built and coloured (metres).
+
+    point_spacing: the merged point cloud is thinned to one point per voxel of this size
+        (2.5 mm).
+    cell_size: the finest Poisson octree cells are at most this big (3.3 mm: about 215K
+        vertices for a 1.75 m person, 3.5 mm gives 195K); the octree depth and the cube's scale follow from
+        the points' extent (the octree refines only near the points, so the cost depends
+        on the cell size, not on the depth).
+    poisson_depth: a fixed octree depth instead (with ``poisson_scale``), or None.
+    poisson_scale: the octree's cube is at least this times the points' bounding box (1.1).
+    poisson_linear_fit: Poisson's linear interpolation of the iso-value.
+    trim_quantile, trim_distance: density trimming (see the module doc): candidates are
+        the vertices in the lowest ``trim_quantile`` of density (2 %), removed only when
+        farther than ``trim_distance`` (1 cm) from every input point.
+    floor_y: the floor's height in the world (0: ground removal levelled it there).
+    sole: add a flat sole at the floor under each foot; sole_height: points at most this
+        far above the floor outline the feet (3 cm); sole_spacing: grid of the sole points.
+    color_erode_px: colour weight ramps from 0 at a view's silhouette/depth edge to 1
+        this many pixels inside (4 px of the super-resolution scan).
+    color_angle_power: viewing-angle weight ``cos(theta) ** power``.
+    color_max_distance: a scan point colours vertices within this distance (8 mm).
+    color_neighbours: scan points per view considered for each vertex.
+    min_points: fewer merged points than this is an error.
+    threads: Poisson threads (-1: all cores).
+    progress: print stage progress (tqdm) on stderr.
+    """
+
+    point_spacing: float = 0.0025
+    cell_size: float = 0.0033
+    poisson_depth: int | None = None
+    poisson_scale: float = 1.1
+    poisson_linear_fit: bool = False
+    trim_quantile: float = 0.02
+    trim_distance: float = 0.01
+    floor_y: float = 0.0
+    sole: bool = True
+    sole_height: float = 0.03
+    sole_spacing: float = 0.004
+    color_erode_px: float = 4.0
+    color_angle_power: float = 2.0
+    color_max_distance: float = 0.008
+    color_neighbours: int = 4
+    min_points: int = 1000
+    threads: int = -1
+    progress: bool = True
+
+    def __post_init__(self):
+        for name in ("point_spacing", "poisson_scale", "trim_distance", "sole_height", "sole_spacing",
+                     "color_max_distance"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise SurfaceError(f"surface settings: {name} must be > 0, got {v}")
+        if not (math.isfinite(self.cell_size) and self.cell_size > 0):
+            raise SurfaceError(f"surface settings: cell_size must be > 0, got {self.cell_size}")
+        if self.poisson_depth is not None and not 5 <= self.poisson_depth <= 12:
+            raise SurfaceError(f"surface settings: poisson_depth {self.poisson_depth} outside 5..12")
+        if not 0 <= self.trim_quantile < 0.5:
+            raise SurfaceError(f"surface settings: trim_quantile {self.trim_quantile} outside [0, 0.5)")
+        if self.poisson_scale < 1.0:
+            raise SurfaceError(f"surface settings: poisson_scale {self.poisson_scale} must be >= 1")
+
+    @classmethod
+    def fast(cls, **kw) -> SurfaceSettings:
+        """A reduced configuration for tests: 7 mm cells (about octree depth 8 for a
+        person), 4 mm points, no progress."""
+        return cls(**({"cell_size": 0.007, "point_spacing": 0.004, "progress": False} | kw))
+
+    def to_json(self) -> dict:
+        return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+@dataclass(frozen=True, eq=False)
+class ViewPoints:
+    """One registered view as the surface stage needs it (world frame).
+
+    points, normals: (N, 3) world positions and unit normals facing the camera.
+    colours: (N, 3) uint8; color_weight: (N,) reliability in [0, 1] (0 at silhouettes).
+    camera: (3,) the camera centre in the world; name: for messages.
+    """
+
+    name: str
+    points: np.ndarray
+    normals: np.ndarray
+    colours: np.ndarray
+    color_weight: np.ndarray
+    camera: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class SurfaceResult:
+    """The mesh: vertices (V, 3) float64, faces (F, 3) int64, colours (V, 4) uint8,
+    vertex normals (V, 3); watertight and the figures of each step (``stats``)."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    colours: np.ndarray
+    normals: np.ndarray
+    watertight: bool
+    stats: dict
+    timings: dict
+
+    @property
+    def vertex_count(self) -> int:
+        return int(len(self.vertices))
+
+    def to_trimesh(self):
+        import trimesh
+
+        return trimesh.Trimesh(self.vertices, self.faces, vertex_colors=self.colours,
+                               vertex_normals=self.normals, process=False, validate=False)
+
+    def write_ply(self, path) -> Path:
+        """Write a binary PLY with vertex colours (and normals), atomically (temporary
+        name in the same folder, then rename)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            data = self.to_trimesh().export(file_type="ply", encoding="binary")
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return path
+
+
+# --------------------------------------------------------------------------- views
+
+
+def view_points(scan: RangeScan, world_points: np.ndarray | None = None,
+                point_rotations: np.ndarray | None = None,
+                settings: SurfaceSettings = SurfaceSettings()) -> ViewPoints:
+    """A scan's valid pixels as :class:`ViewPoints`: world points (by default through the
+    scan's pose; ``world_points`` (N, 3) overrides them, e.g. piecewise-rigid corrected,
+    with ``point_rotations`` (N, 3, 3) camera-to-world rotations for their normals), the
+    colour weight eroded at silhouette and depth edges (``color_erode_px``) and scaled by
+    the viewing angle and range."""
+    n_cam = scan.camera_normals()
+    p_cam = scan.points("camera")
+    if world_points is None:
+        pts = scan.points("world")
+        nrm = n_cam @ scan.pose[:3, :3].T
+    else:
+        pts = np.asarray(world_points, np.float64)
+        if pts.shape != p_cam.shape:
+            raise SurfaceError(f"view {scan.name!r}: {len(pts)} world points for {len(p_cam)} valid pixels")
+        if point_rotations is None:
+            nrm = n_cam @ scan.pose[:3, :3].T
+        else:
+            nrm = np.einsum("nij,nj->ni", point_rotations, n_cam)
+    # Erosion: distance (pixels) from the silhouette and from occluding depth edges.
+    valid = scan.valid
+    edge = ~valid
+    c = apparent_contour(scan.depth, scan.intrinsics, valid)
+    edge[c.rows, c.cols] = True
+    dist = ndimage.distance_transform_cdt(~edge, metric="taxicab").astype(np.float64)
+    ramp = np.clip(dist.ravel()[scan.pixel_index] / max(settings.color_erode_px, 1e-9), 0.0, 1.0)
+    ray = p_cam / np.linalg.norm(p_cam, axis=1, keepdims=True)
+    cos = np.clip(-np.einsum("ni,ni->n", n_cam, ray), 0.0, 1.0)
+    z = p_cam[:, 2]
+    weight = ramp * cos ** settings.color_angle_power / np.maximum(z, 0.1) ** 2
+    good = np.linalg.norm(n_cam, axis=1) > 0.5
+    if scan.colour is None:
+        colours = np.full((len(pts), 3), 160, np.uint8)
+        weight = np.zeros(len(pts))
+    else:
+        colours = scan.colour.reshape(-1, 3)[scan.pixel_index]
+    return ViewPoints(scan.name, pts[good], nrm[good], colours[good], weight[good], scan.pose[:3, 3].copy())
+
+
+# --------------------------------------------------------------------------- topology
+
+
+def edge_report(faces: np.ndarray) -> dict:
+    """Edge counts of a triangle mesh: ``watertight`` (every undirected edge in exactly
+    two faces, used once in each direction: closed, manifold, consistently oriented),
+    boundary / non-manifold / badly oriented edge counts, and the Euler characteristic."""
+    f = np.asarray(faces, np.int64)
+    if len(f) == 0:
+        return {"watertight": False, "edges": 0, "boundary_edges": 0, "nonmanifold_edges": 0,
+                "misoriented_edges": 0, "euler": 0}
+    d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    nv = int(f.max()) + 1
+    key_d = d[:, 0] * nv + d[:, 1]
+    u = np.sort(d, axis=1)
+    key_u = u[:, 0] * nv + u[:, 1]
+    _, cnt_u = np.unique(key_u, return_counts=True)
+    _, cnt_d = np.unique(key_d, return_counts=True)
+    boundary = int(np.count_nonzero(cnt_u == 1))
+    nonmanifold = int(np.count_nonzero(cnt_u > 2))
+    misoriented = int(np.count_nonzero(cnt_d > 1))
+    used = len(np.unique(f))
+    euler = used - len(cnt_u) + len(f)
+    return {"watertight": boundary == 0 and nonmanifold == 0 and misoriented == 0, "edges": int(len(cnt_u)),
+            "boundary_edges": boundary, "nonmanifold_edges": nonmanifold, "misoriented_edges": misoriented,
+            "euler": int(euler)}
+
+
+def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray, clamp: float = 1e3) -> sparse.csr_matrix:
+    """The cotangent Laplacian ``L`` (V, V) (positive semi-definite: ``L = D - W`` with
+    ``W_ij = (cot a_ij + cot b_ij) / 2``). Negative cotangents (obtuse angles) are set to
+    0 and large ones clamped at ``clamp`` (marching-cubes slivers), so L stays an M-matrix
+    and harmonic interpolation stays within the range of the known values."""
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    n = len(v)
+    rows, cols, vals = [], [], []
+    for i, j, k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+        a = v[f[:, j]] - v[f[:, i]]
+        b = v[f[:, k]] - v[f[:, i]]
+        cross = np.linalg.norm(np.cross(a, b), axis=1)
+        cot = np.einsum("ni,ni->n", a, b) / np.maximum(cross, 1e-18)
+        w = 0.5 * np.clip(cot, 0.0, clamp)
+        rows += [f[:, j], f[:, k]]
+        cols += [f[:, k], f[:, j]]
+        vals += [w, w]
+    wmat = sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                             shape=(n, n))
+    deg = np.asarray(wmat.sum(axis=1)).ravel()
+    return (sparse.diags(deg) - wmat).tocsr()
+
+
+def harmonic_fill(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, known: np.ndarray,
+                  screen: float = 1e-6) -> np.ndarray:
+    """``values`` (V, C) with the unknown rows (``~known``) replaced by the harmonic
+    interpolation of the known ones on the mesh: ``L_uu x_u = -L_uk x_k`` (cotangent
+    Laplacian). A tiny screening term (``screen`` times the mean diagonal, pulling to the
+    mean known value) keeps regions without any known vertex well-posed."""
+    vals = np.asarray(values, np.float64)
+    known = np.asarray(known, bool)
+    if known.all():
+        return vals.copy()
+    out = vals.copy()
+    if not known.any():
+        return out
+    lap = cotangent_laplacian(vertices, faces)
+    # Small unit edges keep vertices with no cotangent weight (degenerate fans) attached.
+    unk = np.flatnonzero(~known)
+    kn = np.flatnonzero(known)
+    l_uu = lap[unk][:, unk]
+    l_uk = lap[unk][:, kn]
+    diag = l_uu.diagonal()
+    eps = screen * max(float(np.mean(diag[diag > 0])) if np.any(diag > 0) else 1.0, 1e-12)
+    mean = vals[kn].mean(axis=0)
+    a = (l_uu + sparse.diags(np.full(len(unk), eps))).tocsc()
+    rhs = -(l_uk @ vals[kn]) + eps * mean[None, :]
+    solve = splu(a)
+    out[unk] = solve.solve(np.ascontiguousarray(rhs))
+    return out
+
+
+# --------------------------------------------------------------------------- mesh
+
+
+def poisson_octree(points: np.ndarray, s: SurfaceSettings) -> tuple[int, float]:
+    """(octree depth, cube scale) for Poisson: ``poisson_depth`` / ``poisson_scale`` when
+    the depth is fixed, else the smallest depth whose cells are at most ``cell_size`` in
+    a cube at least ``poisson_scale`` times the points' extent, and the scale that makes
+    the cells exactly ``cell_size``."""
+    if s.poisson_depth is not None:
+        return s.poisson_depth, s.poisson_scale
+    extent = float(np.ptp(points, axis=0).max())
+    depth = int(math.ceil(math.log2(max(extent * s.poisson_scale / s.cell_size, 2.0))))
+    depth = min(max(depth, 5), 12)
+    return depth, max(s.poisson_scale, s.cell_size * 2 ** depth / max(extent, 1e-9))
+
+
+def _sole_points(pts: np.ndarray, s: SurfaceSettings) -> np.ndarray:
+    """Points on the floor under the feet: the footprint of the points within
+    ``sole_height`` of the floor, on a ``sole_spacing`` grid, holes filled."""
+    low = pts[pts[:, 1] < s.floor_y + s.sole_height]
+    if len(low) < 10:
+        return np.zeros((0, 3))
+    g = s.sole_spacing
+    xz = low[:, [0, 2]]
+    lo = xz.min(axis=0) - 3 * g
+    ij = np.floor((xz - lo) / g).astype(np.int64)
+    shape = ij.max(axis=0) + 4
+    occ = np.zeros(shape, bool)
+    occ[ij[:, 0], ij[:, 1]] = True
+    occ = ndimage.binary_closing(occ, iterations=3, border_value=0) | occ
+    occ = ndimage.binary_fill_holes(occ)
+    occ = ndimage.binary_erosion(occ, iterations=1)
+    ii, jj = np.nonzero(occ)
+    return np.stack([lo[0] + (ii + 0.5) * g, np.full(len(ii), s.floor_y), lo[1] + (jj + 0.5) * g], axis=1)
+
+
+class _Stages:
+    def __init__(self, progress: bool, total: int):
+        self.t = {}
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, desc="surface", unit="step", file=sys.stderr, leave=False)
+        self._t0 = time.perf_counter()
+
+    def done(self, name: str) -> None:
+        now = time.perf_counter()
+        self.t[name] = now - self._t0
+        self._t0 = now
+        if self.bar is not None:
+            self.bar.set_postfix_str(name)
+            self.bar.update(1)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSettings()) -> SurfaceResult:
+    """Poisson mesh with vertex colours from registered views (module doc)."""
+    import open3d as o3d
+
+    s = settings
+    if not views:
+        raise SurfaceError("no views to build a surface from")
+    st = _Stages(s.progress, 6)
+    try:
+        pts = np.concatenate([v.points for v in views])
+        nrm = np.concatenate([v.normals for v in views])
+        if len(pts) < s.min_points:
+            names = ", ".join(v.name for v in views)
+            raise SurfaceError(f"{len(pts)} points in {len(views)} views ({names}): need at least "
+                               f"{s.min_points}")
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+        pc.normals = o3d.utility.Vector3dVector(nrm)
+        pc = pc.voxel_down_sample(s.point_spacing)
+        merged = np.asarray(pc.points)
+        normals = np.asarray(pc.normals)
+        normals = normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        n_sole = 0
+        if s.sole:
+            sole = _sole_points(merged, s)
+            n_sole = len(sole)
+            if n_sole:
+                merged = np.concatenate([merged, sole])
+                normals = np.concatenate([normals, np.tile([0.0, -1.0, 0.0], (n_sole, 1))])
+        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
+        pc.normals = o3d.utility.Vector3dVector(normals)
+        st.done("merge")
+        depth, scale = poisson_octree(merged, s)
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+                pc, depth=depth, width=0, scale=scale, linear_fit=s.poisson_linear_fit, n_threads=s.threads)
+        dens = np.asarray(dens)
+        v = np.asarray(mesh.vertices)
+        f = np.asarray(mesh.triangles).astype(np.int64)
+        if len(f) == 0:
+            raise SurfaceError(f"Poisson reconstruction (depth {depth}) of {len(merged)} points "
+                               f"produced no surface")
+        poisson_vertices = len(v)
+        st.done("poisson")
+        # Density trimming: low density AND far from the data.
+        trimmed = 0
+        filled = 0
+        if s.trim_quantile > 0:
+            cand = np.flatnonzero(dens < np.quantile(dens, s.trim_quantile))
+            if len(cand):
+                d, _ = cKDTree(merged).query(v[cand], distance_upper_bound=s.trim_distance, workers=-1)
+                drop = np.zeros(len(v), bool)
+                drop[cand[~np.isfinite(d)]] = True
+                trimmed = int(drop.sum())
+                if trimmed:
+                    keep_f = ~drop[f].any(axis=1)
+                    f = f[keep_f]
+        f, repaired = _make_manifold(f, len(v))
+        v, f = _largest_component(v, f)
+        v, f, filled = _fill_holes(v, f)
+        st.done("trim")
+        # Crop below the floor by moving those vertices onto it (keeps the surface closed).
+        below = v[:, 1] < s.floor_y
+        v = v.copy()
+        v[below, 1] = s.floor_y
+        topo = edge_report(f)
+        st.done("topology")
+        vn = _vertex_normals(v, f)
+        colours, stats_c = _blend_colours(v, vn, views, s)
+        st.done("colour-blend")
+        known = stats_c.pop("_known")
+        if not known.all():
+            colours = harmonic_fill(v, f, colours, known)
+        st.done("colour-fill")
+    finally:
+        st.close()
+    rgba = np.concatenate([np.clip(np.rint(colours), 0, 255).astype(np.uint8),
+                           np.full((len(v), 1), 255, np.uint8)], axis=1)
+    stats = {"poisson_depth": depth, "poisson_scale": round(scale, 4), "input_points": int(len(pts)),
+             "merged_points": int(len(merged) - n_sole), "sole_points": int(n_sole),
+             "poisson_vertices": int(poisson_vertices), "trimmed_vertices": trimmed,
+             "nonmanifold_faces_removed": repaired, "hole_edges_filled": filled,
+             "vertices_below_floor": int(below.sum()), "vertices": int(len(v)), "faces": int(len(f)),
+             **topo, **stats_c}
+    return SurfaceResult(vertices=v, faces=f, colours=rgba, normals=vn, watertight=bool(topo["watertight"]),
+                         stats=stats, timings=st.t)
+
+
+def _largest_component(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The largest edge-connected component (by faces), unreferenced vertices dropped."""
+    n = len(v)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    g = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    from scipy.sparse.csgraph import connected_components
+
+    _, lab = connected_components(g, directed=False)
+    face_lab = lab[f[:, 0]]
+    best = np.argmax(np.bincount(face_lab))
+    f = f[face_lab == best]
+    used = np.unique(f)
+    remap = np.full(n, -1, np.int64)
+    remap[used] = np.arange(len(used))
+    return v[used], remap[f]
+
+
+def _make_manifold(f: np.ndarray, nv: int, rounds: int = 12) -> tuple[np.ndarray, int]:
+    """Faces without non-manifold or inconsistently oriented edges and without pinched
+    boundary vertices: faces on an edge used by more than two faces, or twice in one
+    direction, go, then (repeatedly) every face around a vertex where more than one
+    boundary loop passes, so that every hole is a simple loop the fill can close.
+    (Poisson's marching cubes makes such edges where two sheets nearly touch: a hand at
+    the hip.) Returns the faces and how many were removed."""
+    f0 = len(f)
+    for _ in range(rounds):
+        d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+        face_of = np.tile(np.arange(len(f)), 3)
+        u = np.sort(d, axis=1)
+        key_u = u[:, 0] * nv + u[:, 1]
+        key_d = d[:, 0] * nv + d[:, 1]
+        _, inv_u, cnt_u = np.unique(key_u, return_inverse=True, return_counts=True)
+        _, inv_d, cnt_d = np.unique(key_d, return_inverse=True, return_counts=True)
+        bad = (cnt_u[inv_u] > 2) | (cnt_d[inv_d] > 1)
+        drop = np.zeros(len(f), bool)
+        drop[face_of[bad]] = True
+        boundary = d[(cnt_u[inv_u] == 1) & ~bad]
+        if len(boundary):
+            out_deg = np.bincount(boundary[:, 0], minlength=nv)
+            pinched = out_deg > 1
+            if pinched.any():
+                drop |= pinched[f].any(axis=1)
+        if not drop.any():
+            break
+        f = f[~drop]
+    return f, f0 - len(f)
+
+
+def _fill_holes(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Close every boundary loop with a fan around its centroid (a new vertex), oriented
+    like the faces around it. Returns the mesh and the number of boundary edges closed
+    (0, and the mesh unchanged, when the boundary is not a set of simple loops)."""
+    d = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    nv = len(v)
+    key = np.sort(d, axis=1)
+    key = key[:, 0] * nv + key[:, 1]
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    b = d[cnt[inv] == 1]                      # boundary edges, directed as in their face
+    if len(b) == 0:
+        return v, f, 0
+    verts, local = np.unique(b, return_inverse=True)
+    local = local.reshape(-1, 2)
+    out_deg = np.bincount(local[:, 0], minlength=len(verts))
+    if np.any(out_deg != 1):
+        return v, f, 0                        # pinched boundary: leave it (reported)
+    nxt = np.empty(len(verts), np.int64)
+    nxt[local[:, 0]] = local[:, 1]
+    lab = np.arange(len(verts))
+    jump = nxt.copy()
+    for _ in range(int(np.ceil(np.log2(len(verts) + 1))) + 1):   # pointer jumping: O(log n) steps
+        lab = np.minimum(lab, lab[jump])
+        jump = jump[jump]
+    loops, loop_of = np.unique(lab, return_inverse=True)
+    centre = np.zeros((len(loops), 3))
+    np.add.at(centre, loop_of, v[verts])
+    centre /= np.bincount(loop_of, minlength=len(loops))[:, None]
+    c_idx = nv + loop_of[local[:, 0]]
+    new_f = np.stack([verts[local[:, 1]], verts[local[:, 0]], c_idx], axis=1)
+    return np.concatenate([v, centre]), np.concatenate([f, new_f]), int(len(b))
+
+
+def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    acc = np.zeros_like(v)
+    for c in range(3):
+        acc[:, c] = sum(np.bincount(f[:, k], weights=fn[:, c], minlength=len(v)) for k in range(3))
+    n = np.linalg.norm(acc, axis=1, keepdims=True)
+    return np.where(n > 1e-20, acc / np.maximum(n, 1e-20), np.array([0.0, 1.0, 0.0]))
+
+
+def _blend_colours(v: np.ndarray, vn: np.ndarray, views: list[ViewPoints], s: SurfaceSettings):
+    """Per-vertex colours blended from the views' nearby points (module doc, step 4)."""
+    acc = np.zeros((len(v), 3))
+    wsum = np.zeros(len(v))
+    sig2 = (0.5 * s.color_max_distance) ** 2
+    per_view = {}
+    for view in views:
+        use = view.color_weight > 0
+        if not use.any():
+            per_view[view.name] = 0
+            continue
+        p, n, c, w = view.points[use], view.normals[use], view.colours[use], view.color_weight[use]
+        k = min(s.color_neighbours, len(p))
+        d, j = cKDTree(p).query(v, k=k, distance_upper_bound=s.color_max_distance, workers=-1)
+        d, j = d.reshape(len(v), k), j.reshape(len(v), k)
+        ok = np.isfinite(d)
+        jj = np.where(ok, j, 0)
+        agree = np.einsum("vki,vi->vk", n[jj], vn) > 0.5
+        wk = np.where(ok & agree, w[jj] * np.exp(-np.where(ok, d, 0) ** 2 / sig2), 0.0)
+        acc += np.einsum("vk,vkc->vc", wk, c[jj].astype(np.float64))
+        wsum += wk.sum(axis=1)
+        per_view[view.name] = int(np.count_nonzero(wk.sum(axis=1) > 0))
+    known = wsum > 0
+    col = np.zeros((len(v), 3))
+    col[known] = acc[known] / wsum[known, None]
+    return col, {"coloured_vertices": int(known.sum()), "filled_vertices": int((~known).sum()),
+                 "vertices_per_view": per_view, "_known": known}
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+def surface_distance(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.ndarray,
+                     true_faces: np.ndarray, *, align: bool = True, samples: int = 200000,
+                     icp_distance: float = 0.02, seed: int = 0) -> dict:
+    """Distance from a reconstructed surface to a true one, in metres: points sampled
+    uniformly on the reconstruction (by area), optionally after a rigid best-fit of the
+    reconstruction onto the truth (Open3D point-to-plane ICP, within ``icp_distance``),
+    then their unsigned distances to the true triangles (Open3D RaycastingScene).
+    Returns mean, median, p95, max, the alignment (4x4) and its rotation / translation."""
+    import open3d as o3d
+
+    rec = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                    o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
+    tru = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(true_vertices, np.float64)),
+                                    o3d.utility.Vector3iVector(np.asarray(true_faces, np.int32)))
+    o3d.utility.random.seed(seed)
+    sample = rec.sample_points_uniformly(samples)
+    m = np.eye(4)
+    if align:
+        target = tru.sample_points_uniformly(samples)
+        target.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+        reg = o3d.pipelines.registration
+        for dist in (icp_distance, icp_distance / 2):
+            r = reg.registration_icp(sample, target, dist, m, reg.TransformationEstimationPointToPlane(),
+                                     reg.ICPConvergenceCriteria(max_iteration=50))
+            m = np.asarray(r.transformation)
+    p = np.asarray(sample.points) @ m[:3, :3].T + m[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(tru))
+    d = scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy().astype(np.float64)
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(m[:3, :3]) - 1) / 2, -1, 1))))
+    return {"mean": float(d.mean()), "median": float(np.median(d)), "p95": float(np.quantile(d, 0.95)),
+            "max": float(d.max()), "alignment": m.tolist(), "alignment_deg": ang,
+            "alignment_m": float(np.linalg.norm(m[:3, 3])), "samples": int(len(d))}
+
+
+__all__ = ["SurfaceError", "SurfaceResult", "SurfaceSettings", "ViewPoints", "build_mesh",
+           "cotangent_laplacian", "edge_report", "harmonic_fill", "poisson_octree", "surface_distance",
+           "view_points"]

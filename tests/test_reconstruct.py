@@ -1,0 +1,218 @@
+"""The reconstruction pipeline (capture/reconstruct.py): a simulated four-pose session of
+the parametric human (and of the MakeHuman body when ../shared/data is there) to one
+watertight coloured mesh in the capture's world frame, checked against the ground truth
+after a rigid best fit; the report; and bad sessions (a missing pose, an all-zero depth
+frame, a depth image of the wrong kind, a corrupted PNG, a subject outside the capture
+range), each a clear error naming the stage and the pose or frame, with no output left.
+
+The reduced CI configuration (320x240 sensor, 12 frames per pose, 4 mm voxels, 7 mm
+Poisson cells) reaches 5.2 mm mean and 13.0 mm at the 95th percentile on the parametric
+human, whose arms, head and spine move a few degrees between key poses (MakeHuman body:
+5.1 / 13.2 mm); the bounds below are set for it (mean <= 6.5 mm, p95 <= 18 mm), looser
+than the issue's 3 / 10 mm, which the full configuration (640x480, 200 frames per pose,
+3.3 mm cells) is measured against by benchmarks/bench_capture.py: 3.15 mm mean, 9.5 mm
+p95 on the same subject.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+
+from capture.kinect_sim import KinectSimSettings, SimulatedKinect
+from capture.reconstruct import ReconstructError, ReconstructSettings, reconstruct
+from capture.recording import Recording, write_depth_png
+from capture.session import SessionSettings, capture_session, ground_truth, simulated_session
+from capture.subjects import (
+    KEY_POSES,
+    HumanShape,
+    MeshingSettings,
+    SubjectPose,
+    parametric_human,
+    subject_from_name,
+)
+from capture.surface import edge_report, surface_distance
+
+FRAMES = 12
+CI_MEAN_MM, CI_P95_MM = 6.5, 18.0
+
+
+@pytest.fixture(scope="module")
+def human():
+    return parametric_human(HumanShape(), MeshingSettings(voxel=0.012))
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory, human):
+    root = tmp_path_factory.mktemp("recon") / "session"
+    simulated_session(human, root, reduced=True, prompt=lambda p: None,
+                      session_settings=SessionSettings(frames_per_pose=FRAMES, progress=False))
+    return root
+
+
+def _accuracy(session, mesh_path) -> dict:
+    subject, poses = ground_truth(Recording(session))
+    m = trimesh.load(mesh_path, process=False)
+    return surface_distance(m.vertices, m.faces, subject.posed_vertices(poses["front"]), subject.faces, align=True,
+                            samples=60000)
+
+
+def test_reconstruction_of_the_parametric_human(session, tmp_path):
+    """One reconstruction, checked as a mesh (watertight, coloured, world frame), against
+    the ground truth (surface error after a rigid best fit) and through its report. (One
+    test, so that parallel workers do not each reconstruct the session.)"""
+    out = tmp_path / "out"
+    report = reconstruct(session, out / "MESH.ply", ReconstructSettings.fast(), out / "report.json")
+    assert sorted(p.name for p in out.iterdir()) == ["MESH.ply", "report.json"]
+
+    # The mesh: watertight, coloured, metres, floor at y = 0, the turning axis through the
+    # subject, facing +z (the toes point forward: the feet reach farther toward +z).
+    m = trimesh.load(out / "MESH.ply", process=False)
+    assert len(m.vertices) == report.vertex_count > 20000
+    assert report.watertight and edge_report(m.faces)["watertight"]
+    colours = np.asarray(m.visual.vertex_colors)
+    assert colours.shape == (len(m.vertices), 4) and np.ptp(colours[:, :3]) > 100
+    v = m.vertices
+    assert v[:, 1].min() >= 0.0 and 1.65 < v[:, 1].max() < 1.85
+    assert np.abs(np.median(v[:, [0, 2]], axis=0)).max() < 0.06
+    feet = v[v[:, 1] < 0.05]
+    assert feet[:, 2].max() > -feet[:, 2].min() + 0.05
+
+    # Surface accuracy against the ground truth (the front key pose's surface).
+    d = _accuracy(session, out / "MESH.ply")
+    print(f"\nparametric human, reduced configuration: {1000 * d['mean']:.2f} mm mean, "
+          f"{1000 * d['p95']:.2f} mm p95 after a {d['alignment_deg']:.2f} deg / {1000 * d['alignment_m']:.1f} mm "
+          f"best fit; turns {report.turns_deg}; stages {report.stages}")
+    assert 1000 * d["mean"] <= CI_MEAN_MM and 1000 * d["p95"] <= CI_P95_MM
+    assert d["alignment_deg"] < 1.5 and d["alignment_m"] < 0.02   # already in the world frame
+
+    # The report.
+    data = json.loads((out / "report.json").read_text())
+    assert data["mesh"] == str(out / "MESH.ply") and data["vertex_count"] == report.vertex_count
+    assert set(data["stages"]) >= {"input", "fusion", "ground", "registration", "surface"}
+    assert all(t >= 0 for t in data["stages"].values())
+    assert data["frames_used"] == {p: FRAMES for p in KEY_POSES}
+    assert data["watertight"] is True and data["surface"]["watertight"] is True
+    assert data["settings"]["fusion"]["voxel"] == 0.004 and data["settings"]["surface"]["cell_size"] == 0.007
+    assert data["rig"]["measured"] is True
+    rigid = data["registration"]["rigid"]
+    assert rigid["history"] and rigid["residual_m"] < rigid["history"][0]["rms_before"]
+    assert data["registration"]["piecewise"]["applied"] in (True, False)
+    _, truth = ground_truth(Recording(session))
+    for label in KEY_POSES:
+        cam = np.asarray(data["key_pose_cameras"][label])
+        assert cam.shape == (4, 4) and np.allclose(cam[3], [0, 0, 0, 1])
+        err = (data["turns_deg"][label] - math.degrees(truth[label].yaw) + 180) % 360 - 180
+        assert abs(err) < 3.0, (label, data["turns_deg"][label], math.degrees(truth[label].yaw))
+        f = data["fusion"][label]
+        assert f["frames_used"] == FRAMES and f["refined_pose_error_deg"] < 0.4
+        assert data["ground"][label]["floor_rms_mm"] < 5
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+@pytest.fixture(scope="module")
+def small_session(tmp_path_factory, human):
+    """4 frames per pose: enough to reach every stage, quick to simulate."""
+    root = tmp_path_factory.mktemp("recon_small") / "session"
+    simulated_session(human, root, reduced=True, prompt=lambda p: None,
+                      session_settings=SessionSettings(frames_per_pose=4, progress=False))
+    return root
+
+
+@pytest.fixture
+def copy(small_session, tmp_path):
+    def make(name="bad"):
+        dst = tmp_path / name
+        shutil.copytree(small_session, dst)
+        return dst
+
+    return make
+
+
+def _fails(session_dir, out_dir, match: str, stage: str):
+    out_dir.mkdir(exist_ok=True)
+    with pytest.raises(ReconstructError, match=match) as info:
+        reconstruct(session_dir, out_dir / "MESH.ply", ReconstructSettings.fast(), out_dir / "report.json")
+    assert info.value.stage == stage
+    assert list(out_dir.iterdir()) == [], "a failed reconstruction left files behind"
+    assert isinstance(info.value, ValueError)
+    return info.value
+
+
+def test_missing_pose(copy, tmp_path):
+    root = copy()
+    lines = (root / "frames.jsonl").read_text().splitlines(keepends=True)
+    (root / "frames.jsonl").write_text("".join(x for x in lines if '"pose": "back"' not in x))
+    (root / "poses" / "back.json").unlink()
+    _fails(root, tmp_path / "out", r"stage 'input': .*pose 'back' has no frames", "input")
+
+
+def test_all_zero_depth_frame(copy, tmp_path):
+    root = copy()
+    write_depth_png(root / "depth" / "left" / "000003.png", np.zeros((240, 320), np.float32))
+    _fails(root, tmp_path / "out", r"stage 'fusion': .*frame 3 of pose 'left': 0 valid depth pixels", "fusion")
+
+
+def test_depth_image_that_cannot_hold_metres(copy, tmp_path):
+    # A float or 8-bit image (where NaN would live) is not a 16-bit millimetre PNG.
+    from PIL import Image
+
+    root = copy()
+    Image.fromarray(np.full((240, 320), 128, np.uint8)).save(root / "depth" / "front" / "000001.png")
+    _fails(root, tmp_path / "out", r"frame 1 of pose 'front'.*expected a single-channel 16-bit PNG", "fusion")
+
+
+def test_corrupted_png(copy, tmp_path):
+    root = copy()
+    path = root / "depth" / "front" / "000002.png"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    _fails(root, tmp_path / "out", r"frame 2 of pose 'front'.*corrupt or truncated", "fusion")
+
+
+def test_subject_outside_the_capture_range(tmp_path, human):
+    # The person stands 2 m behind the turning axis (3.2 m from the sensor): the sensor
+    # sees them, the capture range (0.5-2.2 m, 0.7 m around the axis) does not.
+    root = tmp_path / "far"
+    poses = {p: SubjectPose(p, yaw, np.array([0.0, 0.0, -2.0]))
+             for p, yaw in zip(KEY_POSES, (0.0, -math.pi / 2, math.pi, math.pi / 2))}
+    with SimulatedKinect(human, KinectSimSettings.reduced(seed=5), poses=poses) as sensor:
+        capture_session(sensor, root, SessionSettings(frames_per_pose=4, progress=False), prompt=lambda p: None)
+    err = _fails(root, tmp_path / "out", r"stage 'ground': pose 'front': .*nothing left above the floor inside "
+                                         r"the capture cylinder", "ground")
+    assert "radius 0.6 m" in str(err) and "is the subject standing in the capture area?" in str(err)
+
+
+def test_output_folder_keeps_nothing_on_failure_even_with_an_old_mesh(copy, tmp_path):
+    root = copy()
+    (root / "poses" / "right.json").unlink()
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "MESH.ply").write_text("old")
+    with pytest.raises(ReconstructError, match="pose 'right' is incomplete"):
+        reconstruct(root, out / "MESH.ply", ReconstructSettings.fast(), out / "report.json")
+    assert [p.name for p in out.iterdir()] == ["MESH.ply"] and (out / "MESH.ply").read_text() == "old"
+
+
+# --------------------------------------------------------------------------- MakeHuman
+
+
+@pytest.mark.slow
+def test_makehuman_body(shared_data, tmp_path):
+    subject = subject_from_name("makehuman")
+    root = tmp_path / "mh"
+    simulated_session(subject, root, reduced=True, prompt=lambda p: None,
+                      session_settings=SessionSettings(frames_per_pose=FRAMES, progress=False))
+    report = reconstruct(root, tmp_path / "mh.ply", ReconstructSettings.fast())
+    d = _accuracy(root, tmp_path / "mh.ply")
+    print(f"\nMakeHuman body, reduced configuration: {1000 * d['mean']:.2f} mm mean, {1000 * d['p95']:.2f} mm p95, "
+          f"{report.vertex_count} vertices, watertight {report.watertight}")
+    assert report.watertight
+    assert 1000 * d["mean"] <= CI_MEAN_MM and 1000 * d["p95"] <= CI_P95_MM
