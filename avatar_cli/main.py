@@ -281,6 +281,18 @@ def cmd_bench_runtime(args) -> int:
     return 0
 
 
+def cmd_reconstruct(args) -> int:
+    from capture.reconstruct import ReconstructSettings, reconstruct
+
+    settings = ReconstructSettings.fast() if args.fast else ReconstructSettings()
+    report = reconstruct(args.session, args.out, settings, report_path=args.report)
+    total = sum(report.stages.values())
+    print(f"reconstructed {args.session}: {report.vertex_count} vertices, "
+          f"{'watertight' if report.watertight else 'NOT watertight'}, {total:.1f} s "
+          f"({', '.join(f'{k} {v:.1f} s' for k, v in report.stages.items())}) -> {args.out}")
+    return 0
+
+
 # ------------------------------------------------------------------ parser
 
 
@@ -342,6 +354,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0, help="simulation seed")
     s.add_argument("--reduced", action="store_true", help="simulate at 320x240 (fast)")
     s.set_defaults(func=cmd_capture)
+
+    s = sub.add_parser("reconstruct", help="a recorded session -> one watertight coloured mesh (PLY)")
+    s.add_argument("session", help="the session folder written by 'avatar capture'")
+    s.add_argument("-o", "--out", required=True, help="output mesh (.ply)")
+    s.add_argument("--report", help="write a JSON report (timings, poses, residuals, mesh figures)")
+    s.add_argument("--fast", action="store_true", help="the reduced configuration (coarser, quicker)")
+    s.set_defaults(func=cmd_reconstruct)
 
     s = sub.add_parser("rig", help="rig a humanoid mesh (skeleton + skinning weights) into a GLB")
     s.add_argument("mesh", help=".ply, .obj or .glb (a rigged GLB is re-rigged from its mesh)")

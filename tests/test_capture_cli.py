@@ -21,3 +21,11 @@ def test_missing_device_is_one_line(tmp_path, capsys):
     assert main(["capture", "--device", "kinect", "--session", str(tmp_path / "s")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("avatar: error:") and "Kinect" in err[0]
+
+
+def test_reconstruct_names_the_failing_stage(tmp_path, capsys):
+    out = tmp_path / "mesh.ply"
+    assert main(["reconstruct", str(tmp_path / "missing"), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "reconstruction stage 'input'" in err[0] and "no such session" in err[0]
+    assert not out.exists()
