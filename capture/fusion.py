@@ -68,6 +68,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from avatars.mesh import vertex_normals
+
 from .recording import Frame, Intrinsics, Recording, RecordingError, describe_frame, validate_depth
 from .scan import Intrinsics as ScanIntrinsics
 from .scan import RangeScan, depth_normals
@@ -786,7 +788,7 @@ def fuse_pose(frames: Iterable[Frame], intrinsics: Intrinsics, rig: SensorRig = 
         raise FusionError(f"pose {label!r}: the fused volume has no surface (readings in range: "
                           f"{in_range_total} over {len(indices)} frames; min_weight {s.min_weight})")
     if vnorm is None or len(vnorm) != len(verts):
-        vnorm = _vertex_normals(verts, faces)
+        vnorm = vertex_normals(verts, faces)
     t0 = time.perf_counter()
     vcol, vw = _vertex_colours(verts, vnorm, color_data, k, s)
     timer.add("colour", time.perf_counter() - t0)
@@ -855,14 +857,6 @@ def reference_camera(k: Intrinsics, s: FusionSettings, points: np.ndarray,
     if r1 - r0 > cap:
         raise FusionError(f"the fused surface spans {r1 - r0} rows of the reference camera (at most {cap})")
     return ScanIntrinsics(fx, fy, cx, cy - r0), (r1 - r0, w)
-
-
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    acc = np.zeros_like(v)
-    for c in range(3):
-        np.add.at(acc, f[:, c], fn)
-    return acc / np.maximum(np.linalg.norm(acc, axis=1, keepdims=True), 1e-12)
 
 
 def _vertex_colours(v: np.ndarray, n: np.ndarray, color_data: list, k: Intrinsics,

@@ -46,6 +46,8 @@ from scipy import ndimage, sparse
 from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
+from avatars.mesh import vertex_normals
+
 from .scan import RangeScan, apparent_contour
 
 
@@ -435,7 +437,7 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
         v[below, 1] = s.floor_y
         topo = edge_report(f)
         st.done("topology")
-        vn = _vertex_normals(v, f)
+        vn = vertex_normals(v, f)
         colours, stats_c = _blend_colours(v, vn, views, s)
         st.done("colour-blend")
         known = stats_c.pop("_known")
@@ -535,15 +537,6 @@ def _fill_holes(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray, i
     c_idx = nv + loop_of[local[:, 0]]
     new_f = np.stack([verts[local[:, 1]], verts[local[:, 0]], c_idx], axis=1)
     return np.concatenate([v, centre]), np.concatenate([f, new_f]), int(len(b))
-
-
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    acc = np.zeros_like(v)
-    for c in range(3):
-        acc[:, c] = sum(np.bincount(f[:, k], weights=fn[:, c], minlength=len(v)) for k in range(3))
-    n = np.linalg.norm(acc, axis=1, keepdims=True)
-    return np.where(n > 1e-20, acc / np.maximum(n, 1e-20), np.array([0.0, 1.0, 0.0]))
 
 
 def _blend_colours(v: np.ndarray, vn: np.ndarray, views: list[ViewPoints], s: SurfaceSettings):
