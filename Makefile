@@ -15,7 +15,7 @@ PYTEST_ARGS ?=
 
 test: setup
 	$(PY) -m ruff check motions avatars capture runtime avatar_cli tests benchmarks examples
-	$(PY) -m pytest -n 2 $(PYTEST_ARGS)
+	$(PY) -m pytest -n 2 --dist loadgroup $(PYTEST_ARGS)
 
 demo: setup
 	$(PY) examples/roundtrip_demo.py --out demo-output
@@ -33,7 +33,7 @@ $(VENV)/.installed: pyproject.toml
 	  { echo "rapid-avatar needs Python >= 3.11 (found $$($(PYTHON) --version))"; exit 1; }
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install --quiet -e '.[test,dist]'
 	touch $@
 
 $(VALIDATOR)/node_modules/.installed: $(VALIDATOR)/package-lock.json

@@ -199,14 +199,16 @@ def cmd_motions_retarget(args) -> int:
 def cmd_capture(args) -> int:
     from capture.session import SessionSettings, capture_session, open_device, simulated_session
 
+    if args.build and not args.subject:
+        raise ValueError("--build needs --subject ID (the library subject the capture is added to)")
     settings = SessionSettings(frames_per_pose=args.frames_per_pose)
     if args.simulate:
         result = simulated_session(args.simulate, args.session, seed=args.seed,
-                                   reduced=args.reduced, session_settings=settings)
+                                   reduced=args.reduced, session_settings=settings, recorded_at=args.date)
     else:
         sensor = open_device(args.device)
         try:
-            result = capture_session(sensor, args.session, settings)
+            result = capture_session(sensor, args.session, settings, recorded_at=args.date)
         finally:
             close = getattr(sensor, "close", None)
             if close is not None:
@@ -214,7 +216,90 @@ def cmd_capture(args) -> int:
     done = ", ".join(f"{p} ({result.frames.get(p, 0)} frames)" for p in result.poses)
     print(f"session {result.root}: {done}" +
           (f"; resumed, kept {', '.join(result.skipped)}" if result.skipped else ""))
+    if args.build:
+        args.source, args.batch = args.session, None
+        return cmd_build(args)
     return 0
+
+
+def _build_settings(args):
+    from dataclasses import replace
+
+    from capture.build import BuildSettings
+
+    base = BuildSettings.fast(progress=True) if args.fast else BuildSettings()
+    rig = replace(base.rig, weights=replace(base.rig.weights, method=args.weights))
+    return replace(base, rig=rig, keep_scans=args.keep_scans, motions=not args.no_motions)
+
+
+def _preview(args):
+    if args.no_preview:
+        return None
+    from runtime.preview import render_preview
+
+    return render_preview
+
+
+def _stage_line(stage: str, message: str) -> None:
+    if message:  # a stage finished (long stages print their own progress meanwhile)
+        print(f"  {stage:<12} {message}", file=sys.stderr, flush=True)
+
+
+def cmd_build(args) -> int:
+    import time
+
+    from capture.build import build
+
+    settings = _build_settings(args)
+    library = Path(args.library) if args.library else _default_library()
+    if args.batch:
+        return _build_batch(args, settings, library)
+    if not args.source or not args.subject:
+        raise ValueError("build needs SESSION_DIR (or a mesh file) and --subject ID, or --batch 'GLOB'")
+    t0 = time.perf_counter()
+    result = build(args.source, args.subject, library, captured_at=args.date, settings=settings,
+                   preview=_preview(args), progress=_stage_line, display_name=args.name)
+    if args.report:
+        Path(args.report).write_text(json.dumps(result.to_json(), indent=2, default=str) + "\n")
+    height = result.measurements.get("height_m", float("nan"))
+    print(f"built {result.subject} capture {result.capture_id} into {result.library}: height "
+          f"{height:.3f} m, rig confidence {result.quality['rig']['confidence']:.2f}; "
+          f"total {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
+def _default_library():
+    from avatars.library import default_root
+
+    return default_root()
+
+
+def _build_batch(args, settings, library) -> int:
+    import time
+
+    from capture.batch import jobs_from_glob, print_outcome, run_batch
+
+    if args.source:
+        raise ValueError("--batch takes the sessions from its GLOB; give no SESSION_DIR")
+    if not args.subject_from_dir and not args.subject:
+        raise ValueError("--batch needs --subject-from-dir (or one --subject ID for every session)")
+    jobs = jobs_from_glob(args.batch, subject=None if args.subject_from_dir else args.subject,
+                          captured_at=args.date)
+    mode = args.ray or "in this process"
+    print(f"building {len(jobs)} sessions into {library} ({'Ray ' + mode if args.ray else mode})",
+          file=sys.stderr)
+    t0 = time.perf_counter()
+    outcomes = run_batch(jobs, library, settings, preview=_preview(args), ray=args.ray,
+                         workers=args.workers, report=print_outcome)
+    failed = [o for o in outcomes if not o.ok]
+    if args.report:
+        Path(args.report).write_text(json.dumps(
+            [o.result.to_json() if o.ok else {"source": o.job.source, "subject": o.job.subject,
+                                              "error": str(o.error), "stage": o.error.stage}
+             for o in outcomes], indent=2, default=str) + "\n")
+    print(f"built {len(outcomes) - len(failed)} of {len(outcomes)} sessions in "
+          f"{time.perf_counter() - t0:.1f} s" + (f"; {len(failed)} failed" if failed else ""))
+    return 1 if failed else 0
 
 
 def cmd_rig(args) -> int:
@@ -296,6 +381,20 @@ def cmd_reconstruct(args) -> int:
 # ------------------------------------------------------------------ parser
 
 
+def with_build_options(parser):
+    parser.add_argument("--library", help="library folder (default $AVATAR_LIBRARY or ./avatar-library)")
+    parser.add_argument("--name", help="display name for a new subject")
+    parser.add_argument("--report", help="write the build's JSON report (stages, quality, measurements)")
+    parser.add_argument("--fast", action="store_true", help="the reduced reconstruction (coarser, quicker)")
+    parser.add_argument("--weights", default="heat", choices=("heat", "geodesic"))
+    parser.add_argument("--keep-scans", action="store_true",
+                        help="keep the reconstructed mesh and its report in the capture's scans/")
+    parser.add_argument("--no-preview", action="store_true", help="no rendered preview.png")
+    parser.add_argument("--no-motions", action="store_true",
+                        help="do not store the retargeted default motions in avatar.glb")
+    return parser
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="avatar", description="rapid-avatar: scanned people, "
                                 "rigged in minutes, animated by the thousand")
@@ -347,13 +446,34 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("capture", help="record the four key poses (simulated or a real sensor)")
     src = s.add_mutually_exclusive_group(required=True)
     src.add_argument("--simulate", metavar="SUBJECT",
-                     help="a built-in virtual subject (e.g. human, makehuman-average_female) or a mesh file")
+                     help="a built-in virtual subject (human, makehuman-average_female, ...), a person "
+                          "of the cast on a visit (ada, ben@1, cleo@2, dev) or a mesh file")
     src.add_argument("--device", choices=("kinect", "realsense", "azure"))
     s.add_argument("--session", required=True, help="folder for the recorded session (resumed if present)")
     s.add_argument("--frames-per-pose", type=int, default=200)
     s.add_argument("--seed", type=int, default=0, help="simulation seed")
     s.add_argument("--reduced", action="store_true", help="simulate at 320x240 (fast)")
+    s.add_argument("--date", help="the session's date, ISO 8601 with an offset (default now); "
+                   "its capture is dated by it")
+    with_build_options(s)
+    s.add_argument("--build", action="store_true", help="then build the session into the library "
+                   "(as 'avatar build')")
+    s.add_argument("--subject", help="library subject id (with --build)")
     s.set_defaults(func=cmd_capture)
+
+    s = sub.add_parser("build", help="a recorded session -> rigged, animated avatar in the library, "
+                       "as one dated capture")
+    s.add_argument("source", nargs="?", help="a session folder (or an already reconstructed mesh file)")
+    s.add_argument("--subject", help="library subject id (created when new)")
+    s.add_argument("--date", help="capture date, ISO 8601 with an offset (default: the session's)")
+    s.add_argument("--batch", metavar="GLOB", help="build every session folder matching GLOB (quote it)")
+    s.add_argument("--subject-from-dir", action="store_true",
+                   help="with --batch: subject id = session folder name up to '@' or '.'")
+    s.add_argument("--ray", metavar="ADDRESS", help="with --batch: 'local' starts a local Ray, else a "
+                   "cluster address (needs pip install '.[dist]')")
+    s.add_argument("--workers", type=int, help="with --ray local: CPUs for Ray (default all)")
+    with_build_options(s)
+    s.set_defaults(func=cmd_build)
 
     s = sub.add_parser("reconstruct", help="a recorded session -> one watertight coloured mesh (PLY)")
     s.add_argument("session", help="the session folder written by 'avatar capture'")

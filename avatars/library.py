@@ -623,7 +623,7 @@ class Library:
     # -- writing ------------------------------------------------------------------
 
     def add_capture(self, subject_id: str, avatar: Avatar, captured_at, preview=None,
-                    scans=None, meta: Mapping[str, Any] | None = None) -> Capture:
+                    scans=None, meta: Mapping[str, Any] | None = None, clips=()) -> Capture:
         """Add a dated capture of an existing subject, atomically.
 
         avatar: the rigged avatar; its skeleton must have the same joint names and
@@ -636,6 +636,8 @@ class Library:
         meta: JSON-ready dict merged (shallowly) over ``avatar.meta``; the keys in
             :data:`LIBRARY_META_KEYS` are the library's own (recorded in capture.json's
             top level, stamped into avatar.glb and into loaded avatars) and are dropped.
+        clips: motions.Clip objects on ``avatar.skeleton``, written into avatar.glb as
+            glTF animations (e.g. the default motion set retargeted by a build).
         Returns the Capture as listed afterwards.
         """
         validate_subject_id(subject_id)
@@ -650,6 +652,7 @@ class Library:
                   if k not in LIBRARY_META_KEYS}
         _json_bytes(merged, f"subject {subject_id!r}: meta")
         preview_png = None if preview is None else _preview_bytes(preview)
+        clips = tuple(clips)
         scans_dir = None if scans is None else self._scans_source(scans)
         measurements = measure(avatar)
         with self._lock():
@@ -668,11 +671,11 @@ class Library:
             stamped = avatar.with_meta(**{**merged, "subject": subject_id,
                                           "capture": capture_id, "captured_at": _iso(when)})
             self._write_capture(subject_id, capture_id, stamped, record, preview_png,
-                                scans_dir)
+                                scans_dir, clips)
         return self._read_capture(subject_id, capture_id)
 
     def _write_capture(self, subject_id: str, capture_id: str, avatar: Avatar, record: dict,
-                       preview_png: bytes | None, scans_dir: Path | None) -> None:
+                       preview_png: bytes | None, scans_dir: Path | None, clips=()) -> None:
         """Stage the capture's files, fsync them, rename the folder into place (under
         the lock). A Python error on the way removes the staging folder; a crash leaves
         it for the next writer to remove."""
@@ -680,7 +683,7 @@ class Library:
         renamed = False
         try:
             self._stage("staging-created")
-            self._stage_files(staging, avatar, record, preview_png, scans_dir)
+            self._stage_files(staging, avatar, record, preview_png, scans_dir, clips)
             self._stage("before-rename")
             captures_dir = self.subject_path(subject_id) / CAPTURES_DIR
             if not captures_dir.is_dir():
@@ -696,13 +699,13 @@ class Library:
         self._stage("done")
 
     def _stage_files(self, staging: Path, avatar: Avatar, record: dict,
-                     preview_png: bytes | None, scans_dir: Path | None) -> None:
+                     preview_png: bytes | None, scans_dir: Path | None, clips=()) -> None:
         """Write and fsync every file of the capture into ``staging``, capture.json last
         (it records the others' sizes and sha256), then fsync the folder."""
         from . import gltf
 
         files = record["files"]
-        files[AVATAR_FILE] = _write_file(staging / AVATAR_FILE, gltf.to_glb_bytes(avatar))
+        files[AVATAR_FILE] = _write_file(staging / AVATAR_FILE, gltf.to_glb_bytes(avatar, clips))
         self._stage("glb-written")
         if preview_png is not None:
             files[PREVIEW_FILE] = _write_file(staging / PREVIEW_FILE, preview_png)

@@ -374,7 +374,9 @@ class RecordingWriter:
     """
 
     def __init__(self, root, intrinsics: Intrinsics, sensor: dict | None = None,
-                 settings: dict | None = None, poses=()):
+                 settings: dict | None = None, poses=(), created: str | None = None):
+        """created: the session's recording time (ISO 8601) written into a new
+        session.json, default now; a simulated session may set its own clock."""
         self.root = Path(root)
         self.intrinsics = intrinsics
         self.root.mkdir(parents=True, exist_ok=True)
@@ -396,7 +398,7 @@ class RecordingWriter:
             self.info = info
             self.resumed = True
         else:
-            self.info = {"format": FORMAT, "created": _now(), "sensor": sensor or {},
+            self.info = {"format": FORMAT, "created": created or _now(), "sensor": sensor or {},
                          "settings": settings or {}, "poses": list(poses)}
             _atomic_write_text(intr_path, json.dumps(intrinsics.to_json(), indent=2) + "\n")
             _atomic_write_text(session_path, json.dumps(self.info, indent=2) + "\n")

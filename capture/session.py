@@ -209,15 +209,24 @@ class Pacer:
 
 
 def capture_session(sensor: Sensor, out_dir, settings: SessionSettings = SessionSettings(),
-                    prompt: Callable[[Prompt], None] = print_prompt) -> SessionResult:
+                    prompt: Callable[[Prompt], None] = print_prompt, recorded_at=None) -> SessionResult:
     """Run (or resume) the key-pose protocol with ``sensor`` into ``out_dir``.
+
+    recorded_at: the time recorded as the session's (session.json ``created``; an aware
+    datetime or ISO-8601 string), default now; a build dates its capture by it.
 
     Raises RecordingError (a ValueError) when a frame is unusable (NaN, all-zero,
     wrong size), naming the frame and pose, and whatever the sensor or ``prompt``
     raise; whatever was complete stays on disk for the next run.
     """
     root = Path(out_dir)
-    writer = RecordingWriter(root, sensor.intrinsics, sensor.describe(), settings.to_json(), settings.poses)
+    created = None
+    if recorded_at is not None:
+        from avatars.library import parse_time
+
+        created = parse_time(recorded_at, "recorded_at").strftime("%Y-%m-%dT%H:%M:%SZ")
+    writer = RecordingWriter(root, sensor.intrinsics, sensor.describe(), settings.to_json(), settings.poses,
+                             created=created)
     captured, skipped, frames, seconds = [], [], {}, {}
     try:
         recorded = writer.info.get("poses") or list(settings.poses)
@@ -336,7 +345,7 @@ def open_device(name: str, **kw) -> Sensor:
 
 def simulated_session(subject, out_dir, *, frames_per_pose: int = 200, seed: int = 0, reduced: bool = False,
                       prompt: Callable[[Prompt], None] = print_prompt, sim_settings=None,
-                      session_settings: SessionSettings | None = None) -> SessionResult:
+                      session_settings: SessionSettings | None = None, recorded_at=None) -> SessionResult:
     """Convenience: a simulated Kinect v1 (640x480, or 320x240 when ``reduced``) looking at
     ``subject`` (a :class:`capture.subjects.Subject` or a built-in name / mesh path),
     run through :func:`capture_session`."""
@@ -348,4 +357,4 @@ def simulated_session(subject, out_dir, *, frames_per_pose: int = 200, seed: int
     sim = sim_settings or (KinectSimSettings.reduced(seed=seed) if reduced else KinectSimSettings(seed=seed))
     settings = session_settings or SessionSettings(frames_per_pose=frames_per_pose)
     with SimulatedKinect(subject, sim) as sensor:
-        return capture_session(sensor, out_dir, settings, prompt)
+        return capture_session(sensor, out_dir, settings, prompt, recorded_at=recorded_at)

@@ -1360,7 +1360,8 @@ BUILTIN_SUBJECTS = ("human", "human-small", "human-tall", "makehuman", "makehuma
 
 def subject_from_name(spec: str, *, scale: float = 1.0, up: str = "+y", front: str | None = None,
                       meshing: MeshingSettings = MeshingSettings()) -> Subject:
-    """A built-in subject by name (:data:`BUILTIN_SUBJECTS`) or a mesh file path."""
+    """A built-in subject by name (:data:`BUILTIN_SUBJECTS`), a person of
+    :data:`capture.people.CAST` on a visit (``ada``, ``ada@2``) or a mesh file path."""
     if spec == "human":
         return parametric_human(HumanShape(), meshing, name="human")
     if spec == "human-small":
@@ -1372,8 +1373,15 @@ def subject_from_name(spec: str, *, scale: float = 1.0, up: str = "+y", front: s
         return makehuman_subject()
     if spec.startswith("makehuman-"):
         return makehuman_subject(body=spec[len("makehuman-"):])
+    from .people import CAST, parse_person
+
+    found = parse_person(spec)
+    if found is not None:
+        person, visit = found
+        return person.subject(visit, meshing)
     path = Path(spec)
     if path.suffix:
         return mesh_subject(path, scale=scale, up=up, front=front)
-    raise SubjectError(f"subject {spec!r}: not a built-in ({', '.join(BUILTIN_SUBJECTS)}) and not a "
-                       f"mesh file path")
+    raise SubjectError(f"subject {spec!r}: not a built-in ({', '.join(BUILTIN_SUBJECTS)}), not a "
+                       f"person of the cast (NAME or NAME@VISIT, NAME one of {', '.join(CAST)}) and "
+                       f"not a mesh file path")
