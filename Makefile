@@ -11,14 +11,17 @@ VALIDATOR := tools/gltf-validator
 SYSTEM_PACKAGES := libegl1 libgl1-mesa-dri libegl-mesa0 libusb-1.0-0 libgomp1 nodejs npm xvfb
 PYTEST_ARGS ?=
 
-.PHONY: test demo setup system-packages lint bench clean
+.PHONY: test demo roundtrip setup system-packages lint bench clean
 
 test: setup
 	$(PY) -m ruff check motions avatars capture runtime avatar_cli tests benchmarks examples
 	$(PY) -m pytest -n 2 --dist loadgroup $(PYTEST_ARGS)
 
 demo: setup
-	$(PY) examples/roundtrip_demo.py --out demo-output
+	$(PY) examples/product_demo.py --out demo-output
+
+roundtrip: setup
+	$(PY) examples/roundtrip_demo.py --out roundtrip-output
 
 bench: setup
 	$(PY) benchmarks/bench_library.py
@@ -44,4 +47,4 @@ lint: setup
 	$(PY) -m ruff check motions avatars capture runtime avatar_cli tests benchmarks examples
 
 clean:
-	rm -rf $(VENV) $(VALIDATOR)/node_modules demo-output bench-output .pytest_cache
+	rm -rf $(VENV) $(VALIDATOR)/node_modules demo-output roundtrip-output bench-output .pytest_cache

@@ -837,19 +837,14 @@ class Library:
 
     def timeline(self, subject_id: str) -> list[dict]:
         """One JSON-ready row per capture, oldest first: ``capture``, ``captured_at``
-        (ISO UTC), ``height_m``, ``arm_span_m``, ``surface_area_m2``, ``volume_m3``,
-        ``bone_lengths_m`` (from capture.json; None where absent) and ``error`` (None, or
-        the problem of a damaged capture)."""
-        rows = []
-        for c in self.captures(subject_id):
-            m = c.measurements
-            rows.append({
-                "capture": c.id, "captured_at": _iso(c.captured_at),
-                "height_m": m.get("height_m"), "arm_span_m": m.get("arm_span_m"),
-                "surface_area_m2": m.get("surface_area_m2"), "volume_m3": m.get("volume_m3"),
-                "bone_lengths_m": m.get("bone_lengths_m"), "error": c.error,
-            })
-        return rows
+        (ISO UTC), ``error`` (None, or the problem of a damaged capture), every body
+        measurement (``height_m``, ``arm_span_m``, ``inseam_m``, the girths,
+        ``surface_area_m2``, ``volume_m3``, ``bone_lengths_m``; None where absent), the
+        change of each since the previous readable capture and the preview's path: the
+        rows of :func:`avatars.timeline.timeline_report`."""
+        from .timeline import timeline_report
+
+        return timeline_report(self, subject_id).to_json()
 
     # -- writer plumbing ------------------------------------------------------------
 

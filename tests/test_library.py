@@ -372,8 +372,9 @@ def test_timeline(alice, tube):
     assert rows[0]["height_m"] == pytest.approx(1.8, abs=1e-6)
     assert rows[1]["height_m"] == pytest.approx(1.9, abs=1e-6)
     assert rows[1]["bone_lengths_m"]["joint1"] == pytest.approx(1.9 / 4)
-    assert set(rows[0]) == {"capture", "captured_at", "height_m", "arm_span_m",
-                            "surface_area_m2", "volume_m3", "bone_lengths_m", "error"}
+    assert set(rows[0]) >= {"capture", "captured_at", "height_m", "arm_span_m", "inseam_m",
+                            "surface_area_m2", "volume_m3", "bone_lengths_m", "error", "changes"}
+    assert rows[1]["changes"]["height_m"] == pytest.approx(0.1, abs=1e-6)
     assert rows[0]["error"] is None
     json.dumps(rows, allow_nan=False)
 
