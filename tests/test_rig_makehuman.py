@@ -16,6 +16,7 @@ from avatars import gltf
 from capture.rigging import RigSettings, WeightSettings, rig_mesh
 from capture.rigging import makehuman_truth as mt
 from motions import forward_kinematics, quat
+from motions.humanoid import CANONICAL_BONES
 
 MEAN_BOUND = 0.015          # metres, mean over the 15 true joints
 MAX_BOUND = 0.04
@@ -80,6 +81,45 @@ def test_body_with_eyes_teeth_hair_and_other_components(mh_root):
     avatar, _ = rig_mesh(body.vertices, body.faces)
     assert_within_bounds(joint_errors(avatar, body.joints), "body + helpers")
     assert np.allclose(avatar.mesh.weights.sum(1), 1.0, atol=1e-6)    # every piece weighted
+
+
+def _bend_knees(body, weights, degrees: float):
+    """The body standing with bent knees, skinned with MakeHuman's own weights
+    (``weights`` (V, J), canonical columns): each thigh swung forward about its hip
+    joint and each shank back about its knee by ``degrees``, the feet level. Returns
+    the vertices and the moved true joints."""
+    names = [b for b, _ in CANONICAL_BONES]
+    t = np.radians(degrees)
+
+    def rx(a):
+        return np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+
+    v = body.vertices.astype(np.float64)
+    truth = dict(body.joints)
+    posed = v * weights.sum(1, keepdims=True)
+    for side in ("left", "right"):
+        hip, knee, ankle = (body.joints[f"{side}{n}"] for n in ("UpperLeg", "LowerLeg", "Foot"))
+        knee2 = hip + rx(-t) @ (knee - hip)
+        ankle2 = knee2 + rx(t) @ (ankle - knee)
+        truth[f"{side}LowerLeg"], truth[f"{side}Foot"] = knee2, ankle2
+        for joint, moved in ((f"{side}UpperLeg", hip + (v - hip) @ rx(-t).T),
+                             (f"{side}LowerLeg", knee2 + (v - knee) @ rx(t).T),
+                             (f"{side}Foot", ankle2 + (v - ankle)), (f"{side}Toes", ankle2 + (v - ankle))):
+            w = weights[:, names.index(joint), None]
+            posed += w * (moved - v)
+    return posed, truth
+
+
+@pytest.mark.parametrize("name", [None, "average_male"])
+def test_body_standing_with_bent_knees(mh_root, name):
+    # Knees bent by 24 degrees: the fit keeps to the proportions (on a real leg the bend
+    # of the sections' centre line lies well off the knee, pulled by calf and thigh:
+    # taking the knee there and the hip a shank's length above it misses by 4-5 cm).
+    body = mt.truth_body(name, root=mh_root)
+    v, truth = _bend_knees(body, mt.canonical_weights(root=mh_root)[body.source_index], 12.0)
+    assert np.linalg.norm(truth["leftLowerLeg"] - body.joints["leftLowerLeg"]) > 0.05
+    avatar, _ = rig_mesh(v, body.faces)
+    assert_within_bounds(joint_errors(avatar, truth), f"{body.name}, bent knees")
 
 
 def _cut_holes(vertices, faces, count, radius, seed):
@@ -152,10 +192,11 @@ def test_weights_against_makehumans_own(mh_root, base_rig):
     (p, r), (pp, pr) = influence_scores(ours, truth)
     assert p >= 0.85 and r >= 0.85, (p, r)
     assert pp >= 0.85 and pr >= 0.85, (pp, pr)
-    # Geodesic binding is selectable and broader (Dionne's falloff): it keeps the recall.
+    # Geodesic binding is selectable and holds the same bound.
     geo, _ = rig_mesh(body.vertices, body.faces, settings=RigSettings(weights=WeightSettings(method="geodesic")))
-    (gp, gr), _ = influence_scores(_dense(geo.mesh.joints, geo.mesh.weights), truth)
-    assert gr >= 0.95 and gp >= 0.7, (gp, gr)
+    (gp, gr), (gpp, gpr) = influence_scores(_dense(geo.mesh.joints, geo.mesh.weights), truth)
+    assert gp >= 0.85 and gr >= 0.85, (gp, gr)
+    assert gpp >= 0.85 and gpr >= 0.85, (gpp, gpr)
 
 
 def test_export_validates(base_rig, tmp_path, gltf_validator):
@@ -240,7 +281,9 @@ def _gltf_map(skel, pos) -> dict[str, int]:
     """Their generated joint names -> VRM, derived from the hierarchy: the root is the
     hips; its two children with a 3-joint chain below are the legs (left = +x of the
     positions ``pos``, given in the avatar frame); the remaining child leads up the
-    spine to the joint where the two 3-joint arm chains branch off; above it the neck."""
+    spine to the joint where the two 3-joint arm chains branch off (the upperChest);
+    above it the neck, and the neck's one child the head. (The spine joint between the
+    hips and the branch is left out: they have one there, we have spine and chest.)"""
     kids = skel.children
 
     def chain(j):
@@ -269,15 +312,24 @@ def _gltf_map(skel, pos) -> dict[str, int]:
     m["upperChest"] = branch
     up = [c for c in kids[branch] if c not in arms][0]
     m["neck"] = up
+    if len(kids[up]) == 1:
+        m["head"] = kids[up][0]
     return m
 
 
-# Their thigh joints sit 1.7 % of the height *below* the crotch and their head joint at
-# the bottom of the head (toy rigs); ours are anatomical (hip centres above the crotch,
-# the head pivot at the skull base), so those are reported, not bounded.
-GLTF_JOINTS = ["hips", "leftLowerLeg", "rightLowerLeg", "leftFoot", "rightFoot", "leftUpperArm",
-               "rightUpperArm", "leftLowerArm", "rightLowerArm", "leftHand", "rightHand",
-               "upperChest", "neck"]
+#: Bounded: every mapped joint but these two pairs, whose joints have another meaning
+#: than ours (the test checks that on their data):
+#: - Their thigh joints are no hip joints: they sit at the top of the leg tubes, 1.7 %
+#:   of the height *below* the crotch, under a pelvis without shape (its section's area
+#:   varies by 5 % from the crotch to 4 % above it). A femoral head lies above the
+#:   crotch: 3.6-4.9 % of the height on MakeHuman's five bodies, where our fit puts it
+#:   (within 2.4 cm, and 1.8 cm with the knees bent); a fit that took their place would
+#:   miss MakeHuman's by 5-7 % of the height. Bounded here: the horizontal offset.
+#: - Their toe joint is no ball of the foot: a hinge 3 cm in front of the ankle (17 %
+#:   of the way from the ankle to the toe tip, 41 % of the foot from the heel) that
+#:   moves the whole forefoot; MakeHuman's toe joints, the balls of the feet, lie at
+#:   69-70 % (75-77 %), where ours are (test_toes_at_the_ball_of_the_foot).
+OTHER_MEANING = {"leftUpperLeg", "rightUpperLeg", "leftToes", "rightToes"}
 
 
 @pytest.mark.parametrize("name,front", [("CesiumMan", "x"), ("RiggedFigure", "z")])
@@ -292,9 +344,37 @@ def test_khronos_samples_rerigged_from_their_meshes(shared_data, tmp_path, gltf_
     R = np.asarray(report.rotation)
     their_pos = theirs.skeleton.rest_positions @ R.T
     mapping = _gltf_map(theirs.skeleton, their_pos)
-    assert set(GLTF_JOINTS) <= set(mapping)
+    assert len(mapping) == 18 and set(mapping) <= set(avatar.skeleton.names)
     ours = dict(zip(avatar.skeleton.names, avatar.skeleton.rest_positions))
     height = float(np.ptp(avatar.mesh.vertices[:, 1]))
     rel = {j: float(np.linalg.norm(ours[j] - their_pos[mapping[j]])) / height for j in mapping}
-    bad = {j: round(rel[j], 3) for j in GLTF_JOINTS if rel[j] > 0.05}
+    bad = {j: round(rel[j], 3) for j in mapping if j not in OTHER_MEANING and rel[j] > 0.05}
     assert not bad, f"{name}: joints beyond 5 % of the height: {bad}"
+    crotch = report.landmarks["crotch"]
+    for side in ("left", "right"):
+        thigh = their_pos[mapping[f"{side}UpperLeg"]]
+        assert thigh[1] < crotch, (side, thigh[1], crotch)
+        assert np.linalg.norm((ours[f"{side}UpperLeg"] - thigh)[[0, 2]]) < 0.05 * height, side
+    # Their head joint is the bone that moves the head (the neck's child), at its bottom
+    # (our chin); their toe joint is a hinge near the ankle.
+    v = theirs.mesh.vertices.astype(np.float64) @ R.T
+    head = mapping["head"]
+    chin, top = report.landmarks["chin"][1], report.landmarks["top"]
+    upper_head = v[:, 1] > 0.5 * (chin + top)
+    share = np.where(theirs.mesh.joints[upper_head] == head, theirs.mesh.weights[upper_head], 0).sum(1)
+    assert share.mean() > 0.5 and abs(their_pos[head][1] - chin) < 0.02 * height
+    for side in ("left", "right"):
+        foot, toe = their_pos[mapping[f"{side}Foot"]], their_pos[mapping[f"{side}Toes"]]
+        tip = np.asarray(report.landmarks[f"{side}_toe_tip"])
+        assert (toe[2] - foot[2]) / (tip[2] - foot[2]) < 0.35, side
+
+
+def test_toes_at_the_ball_of_the_foot(mh_root, base_rig):
+    # MakeHuman's toe joints (the first joint of each toe, the ball of the foot) are
+    # the canonical toes' truth: their mean, within the joint bound.
+    body, avatar, _ = base_rig
+    cubes = mt.cube_centres(mt.load_base(mh_root), mt.body_vertices(root=mh_root))
+    pos = dict(zip(avatar.skeleton.names, avatar.skeleton.rest_positions))
+    for side, s in (("left", "l"), ("right", "r")):
+        truth = np.mean([cubes[f"joint-{s}-toe-{t}-1"] for t in range(1, 6)], axis=0)
+        assert np.linalg.norm(pos[f"{side}Toes"] - truth) <= MAX_BOUND, side

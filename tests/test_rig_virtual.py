@@ -182,11 +182,14 @@ def test_deformation_under_the_default_clips(request, clips, body, clip_name):
     assert r["volume_change"] < 0.10, f"{what}: volume changed by {r['volume_change']:.1%}"
 
 
-@pytest.mark.xfail(strict=True, reason="known limit: geodesic voxel binding's broad falloff loses 11 % of "
-                   "the MakeHuman body's volume in the jump's deepest crouch (bone heat, the default: 6 %)")
-def test_geodesic_weights_hold_the_volume_in_the_jump(clips, shared_data):
+@pytest.mark.parametrize("clip_name", ["walk", "jump"])
+def test_geodesic_weights_hold_the_volume(clips, shared_data, clip_name):
+    # Measured from each vertex's nearest bone, the geodesic falloff no longer spreads
+    # over a thick limb's width (from the bone itself the jump's deepest crouch lost 11 %).
     body = mt.truth_body(root=shared_data / "makehuman")
     avatar, _ = rig_mesh(body.vertices, body.faces,
                          settings=RigSettings(weights=WeightSettings(method="geodesic")))
-    clip, _ = retarget(clips["jump"], avatar.skeleton)
-    assert _check_deformation(avatar, clip)["volume_change"] < 0.10
+    clip, _ = retarget(clips[clip_name], avatar.skeleton)
+    r = _check_deformation(avatar, clip)
+    assert r["volume_change"] < 0.10, f"geodesic {clip_name}: volume changed by {r['volume_change']:.1%}"
+    assert r["grow"] < 0.25 * r["limb"]

@@ -16,6 +16,7 @@ from capture.rigging.weights import (
     compute_weights,
     cotangent_laplacian,
     geodesic_binding,
+    geodesic_falloff,
     joint_distances,
     skeleton_bones,
     top_influences,
@@ -71,6 +72,20 @@ def test_weights_on_a_tube_follow_its_chain(method):
     order = np.argsort(v[ring, 1])
     w0 = W[ring][order, 0] / W[ring][order].sum(1)
     assert np.all(np.diff(w0) <= 1e-6)
+
+
+def test_geodesic_falloff_does_not_widen_with_the_limb():
+    # Two bones, one 3 voxels farther than the other, seen from the skin of a thin
+    # (radius 2 voxels) and a thick (radius 12) limb: beyond the nearest bone, the
+    # farther bone's share does not depend on the limb's thickness.
+    D = np.array([[2.0, 5.0], [12.0, 15.0], [np.inf, 4.0]])
+    share = lambda w: w[:, 1] / w.sum(1)                              # noqa: E731
+    beyond = geodesic_falloff(D, 0.2)
+    assert share(beyond)[0] == pytest.approx(share(beyond)[1])
+    assert share(beyond)[0] == pytest.approx(1 / (1 + (0.8 * 4 + 0.2 * 16) ** 2))     # d = 1 and 4
+    plain = geodesic_falloff(D, 0.2, beyond_nearest=False)
+    assert share(plain)[1] > 2 * share(plain)[0]                       # from the bone: wider
+    assert beyond[2, 0] == 0 and plain[2, 0] == 0 and beyond[2, 1] == 1.0
 
 
 def test_geodesic_binding_does_not_cross_a_gap():

@@ -34,7 +34,10 @@ of the limb it belongs to:
 3. **Neck and head.** Horizontal cross-sections of the head-neck column give the chin
    (where the face's front edge recedes most), the narrowest neck and the shoulder
    line; the neck joint is averaged from those, a fixed depth behind the throat; the
-   head joint (skull base) sits a fixed share of the head's height above the chin.
+   head joint (skull base) sits a fixed share of the head's height above the chin, but
+   not much above the nape (where the back of the sections steps back from the neck
+   to the occiput: a toy's or a cartoon's big head sits on its neck there too), and
+   never behind the neck joint.
 4. **Spine** joints divide the torso's centre line between hips and neck.
 
 Each step scores how much it trusts what it found; the fit's confidence is the
@@ -123,6 +126,9 @@ class FitSettings:
         weighted ``shoulder_front_blend``, of "``shoulder_front_depth`` behind the front
         of the shoulder" and the upper arm's section centroids.
     head_fraction: head joint (skull base) between the chin and the top of the head.
+    nape_step: the nape is where the back of the sections has moved this share of the
+        way from the back of the neck to the back of the head.
+    head_above_nape: the head joint lies at most this far above the nape.
     head_depth_fraction: its depth, as a fraction of the head section back to front.
     neck_below_chin, neck_below_narrowest: neck joint below the chin, and below the
         narrowest neck section (two of its estimates, averaged).
@@ -155,6 +161,8 @@ class FitSettings:
     shoulder_front_depth: float = 0.034
     shoulder_front_blend: float = 0.5
     head_fraction: float = 0.352
+    nape_step: float = 0.5
+    head_above_nape: float = 0.02
     head_depth_fraction: float = 0.32
     neck_below_chin: float = 0.017
     neck_below_narrowest: float = 0.011
@@ -703,6 +711,28 @@ def _central_sections(grid: VoxelGrid, mask: np.ndarray, j_lo: int, j_hi: int, x
     return rows
 
 
+def _nape(y: np.ndarray, zmin: np.ndarray, ok: np.ndarray, neck_y: float, chin: float, top: float,
+          step: float, h: float) -> float | None:
+    """The nape's height (metres) from the back edges ``zmin`` of the head-neck column's
+    horizontal sections at heights ``y`` (``ok``: non-empty): going up from the back
+    of the neck's most forward point (between the narrowest neck ``neck_y`` and 0.3 of
+    the head above the chin), the first section whose back edge lies ``step`` of the
+    way back to the back of the head. None where the head does not stand out behind the
+    neck by a voxel ``h``."""
+    head = ok & (y > chin) & (y < top)
+    neck = np.flatnonzero(ok & (y >= neck_y) & (y <= chin + 0.3 * (top - chin)))
+    if len(neck) == 0 or not head.any():
+        return None
+    k0 = neck[int(np.argmax(zmin[neck]))]
+    back_neck, back_head = zmin[k0], float(np.min(zmin[head]))
+    if back_neck - back_head < h:
+        return None
+    reached = np.flatnonzero(ok & (y > y[k0]) & (zmin <= back_neck - step * (back_neck - back_head)))
+    if len(reached) == 0:
+        return None
+    return float(y[reached[0]] - h / 2)
+
+
 def _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s: FitSettings, out, marks, checks):
     xs, ys, zs = _axes(grid)
     h = grid.size
@@ -738,14 +768,26 @@ def _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s: FitSettings
             estimates.append(0.5 * (neck_min_y + shoulder_top))
         marks["shoulder_line"] = [x_mid, shoulder_top, z_mid]
     neck_y = float(np.mean(estimates))
+    # Head joint (skull base): a share of the head's height above the chin, but not
+    # more than a little above the nape, where the back of the sections moves back from
+    # the neck to the occiput (MakeHuman's joint-head lies within 0.6 cm of it on four
+    # of its five bodies). A head of other proportions than a person's (a toy's, a
+    # cartoon's: a fifth of the height) sits on its neck at the nape too.
     head_y = chin + s.head_fraction * head_h
+    nape = _nape(y, zmin, ok, neck_min_y, chin, top, s.nape_step, h)
+    if nape is not None:
+        head_y = min(head_y, nape + s.head_above_nape * H)
+        marks["nape"] = [x_mid, nape, z_mid]
     # Neck depth: a fixed depth behind the throat (the cervical spine lies in the back
     # half of the neck, behind the larynx and trachea); the section's centroid would be
     # pulled back by a heavy trapezius or hair.
     zmax_f = np.nan_to_num(zmax, nan=z_mid)
     neck_z = np.interp(neck_y, y, zmax_f) - s.neck_behind_throat * H
     kh = int(np.argmin(np.abs(y - head_y)))
-    head_z = zmin[kh] + s.head_depth_fraction * (zmax[kh] - zmin[kh])
+    # The skull base rests on the cervical spine: a fixed share of the head's section
+    # from its back (the face in front), but never behind the neck joint (a head with
+    # no face, or one much deeper than the neck, would put it behind the neck).
+    head_z = max(zmin[kh] + s.head_depth_fraction * (zmax[kh] - zmin[kh]), neck_z)
     out["neck"] = np.array([x_mid, neck_y, neck_z])
     out["head"] = np.array([x_mid, head_y, head_z])
     kj = int(np.argmin(np.abs(y - (chin + 0.015 * H))))

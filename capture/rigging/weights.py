@@ -21,7 +21,9 @@ nearest coarse vertices of the same surface region.
 Geodesic voxel binding (Dionne & de Lasa 2013). Geodesic distances through the
 voxel volume (Dijkstra on the 26-connected voxel graph) from the voxels each joint's
 segments pass through; weight ``1 / ((1 - a) d + a d^2)^2`` with ``d`` in voxels and
-falloff ``a`` (default 0.2); each vertex reads the distances of its voxel (the
+falloff ``a`` (default 0.2), measured beyond the vertex's nearest bone (the
+path in to the bone, the limb's radius, would otherwise flatten the falloff on thick
+limbs); each vertex reads the distances of its voxel (the
 nearest inside voxel for vertices outside the volume, so disconnected pieces such as
 buttons, hair or a prop are weighted from the volume too).
 
@@ -61,6 +63,13 @@ class WeightSettings:
     max_solve_vertices: above this the heat system is solved on a clustered mesh of
         about this many vertices and interpolated back.
     falloff: geodesic binding's alpha.
+    beyond_nearest: measure each bone's geodesic distance beyond the vertex's nearest
+        bone's, not from the bone itself. Dionne & de Lasa's distance from the bone
+        includes, for every bone alike, the way from the vertex in to its own bone: the
+        limb's radius, which flattens the falloff on a thick limb (the thigh blends
+        with the pelvis and the shank across its whole width: MakeHuman's influence
+        sets matched at 77 % precision, and the jump's deepest crouch lost 11 % of the
+        body's volume; beyond the nearest: 93 %, and 5 %, less than bone heat's 6 %).
     geodesic_limit: geodesic distances are followed up to this fraction of the body
         height (beyond it a bone's weight is negligible next to a nearer bone's).
     min_weight: influences below this share of a vertex's total are dropped before
@@ -71,6 +80,7 @@ class WeightSettings:
     heat_c: float = 8.0
     max_solve_vertices: int = 40_000
     falloff: float = 0.2
+    beyond_nearest: bool = True
     geodesic_limit: float = 0.3
     min_weight: float = 0.01
 
@@ -314,6 +324,27 @@ def _bone_voxels(g: VoxelGraph, grid: VoxelGrid, bones: Bones, joint: int) -> np
     return np.unique(nodes)
 
 
+def geodesic_falloff(D: np.ndarray, falloff: float, beyond_nearest: bool = True) -> np.ndarray:
+    """Dionne & de Lasa's weights ``1 / ((1 - a) d + a d^2)^2`` (rows not normalised)
+    from geodesic distances ``D`` (V, J) in voxels (inf: beyond the limit), with
+    ``d = D + 1``, or with ``d = D - min_j D + 1`` (each bone's distance beyond the
+    vertex's nearest bone) when ``beyond_nearest``."""
+    shift = 1.0
+    if beyond_nearest:
+        nearest = D.min(axis=1, keepdims=True)
+        shift = 1.0 - np.where(np.isfinite(nearest), nearest, 0.0)
+    dv = D + shift                                  # d, the one (V, J) array
+    far = ~np.isfinite(dv)
+    dv[far] = 1.0
+    w = dv * falloff
+    w += 1 - falloff
+    w *= dv                                         # (1 - a) d + a d^2
+    np.square(w, out=w)
+    np.reciprocal(w, out=w)
+    w[far] = 0.0
+    return w
+
+
 def geodesic_binding(vertices: np.ndarray, grid: VoxelGrid, bones: Bones,
                      settings: WeightSettings = WeightSettings(), graph: VoxelGraph | None = None
                      ) -> np.ndarray:
@@ -327,14 +358,12 @@ def geodesic_binding(vertices: np.ndarray, grid: VoxelGrid, bones: Bones,
     if len(outside):
         _, nn = cKDTree(g.points).query(np.asarray(vertices, np.float64)[outside])
         node[outside] = nn
-    a = settings.falloff
     height = float(np.ptp(g.points[:, 1])) + grid.size
     limit = settings.geodesic_limit * height
-    W = np.zeros((len(vertices), bones.joint_count))
+    D = np.empty((len(vertices), bones.joint_count))
     for j in range(bones.joint_count):                     # one Dijkstra per joint
-        d = g.geodesic(_bone_voxels(g, grid, bones, j), limit=limit)
-        dv = d[node] / grid.size + 1.0
-        W[:, j] = np.where(np.isfinite(dv), 1.0 / ((1 - a) * dv + a * dv * dv) ** 2, 0.0)
+        D[:, j] = g.geodesic(_bone_voxels(g, grid, bones, j), limit=limit)[node] / grid.size
+    W = geodesic_falloff(D, settings.falloff, settings.beyond_nearest)
     # A vertex farther than the limit from every bone (a distant prop) takes its
     # nearest joint.
     empty = W.sum(1) <= 0
