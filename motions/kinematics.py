@@ -196,6 +196,15 @@ def local_rotations(skeleton: Skeleton, global_rotations: np.ndarray) -> np.ndar
 # -- the fast path ---------------------------------------------------------------------
 
 _prange = range  # replaced by numba.prange before the kernels compile
+
+
+def quiet_numba_tbb() -> None:
+    """Numba tries its TBB threading layer first and warns when the system's TBB is too
+    old before falling back to OpenMP (which is what runs); that warning says nothing a
+    user can act on, so it is filtered."""
+    import warnings
+
+    warnings.filterwarnings("ignore", message=r"The TBB threading layer requires")
 _NUMBA = None
 _NUMBA_LOCK = threading.Lock()
 
@@ -414,6 +423,7 @@ def numba_kernels() -> _Kernels | None:
                         import numba
                     except ImportError:
                         numba = None
+                    quiet_numba_tbb()
                     if numba is not None:
                         kernels = _Kernels(numba)
                 _NUMBA = kernels

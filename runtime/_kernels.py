@@ -17,6 +17,10 @@ import numba  # noqa: F401  (runtime._fast reads numba.get_num_threads from here
 import numpy as np
 from numba import njit, prange
 
+from motions.kinematics import quiet_numba_tbb
+
+quiet_numba_tbb()
+
 opts = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
 
 @njit(**opts)

@@ -48,9 +48,10 @@ def built(tmp_path_factory):
     one after another, into one library."""
     root = tmp_path_factory.mktemp("product")
     for folder, subject, date in SESSIONS:
+        keep = ["--keep-scans"] if subject == "ada" else []
         rc = main(["capture", "--simulate", folder, "--session", str(root / "sessions" / folder),
                    "--frames-per-pose", FRAMES, "--reduced", "--date", date, "--build", "--subject", subject,
-                   "--fast", "--library", str(root / "library")])
+                   "--fast", "--library", str(root / "library"), *keep])
         assert rc == 0, folder
     return root
 
@@ -77,6 +78,11 @@ def test_capture_build_library_crowd(built, capsys, gltf_validator):
     avatar, clips = gltf.read(glb)
     assert sorted(c.name for c in clips) == ["idle", "jump", "run", "turn", "walk"]
     assert avatar.skeleton.names == lib.load(caps[1]).skeleton.names
+    ada = lib.latest("ada")
+    assert (ada.path / "scans" / "mesh.ply").is_file() and (ada.path / "scans" / "reconstruction.json").is_file()
+    assert not (caps[0].path / "scans").exists()
+    for c in [*caps, ada]:
+        lib.verify(c)          # every file as capture.json records it
 
     from crowd_pixels import characters_seen, empty_frame, frames_of
 
