@@ -246,3 +246,21 @@ def test_people_change_between_visits():
         ada.shape(-1)
     with pytest.raises(SubjectError, match="cast"):
         subject_from_name("zed@1")
+
+
+def test_build_from_a_mesh_file(tmp_path):
+    from capture.subjects import HumanShape, MeshingSettings, parametric_human
+
+    subject = parametric_human(HumanShape(height=1.7), MeshingSettings(voxel=0.02))
+    path = tmp_path / "scan.ply"
+    trimesh.Trimesh(subject.vertices, subject.faces, process=False).export(path)
+    stages = []
+    result = build(path, "dee", tmp_path / "lib", captured_at="2026-12-02T08:00:00+01:00",
+                   settings=BuildSettings.fast(), progress=lambda stage, msg: stages.append((stage, msg)))
+    assert [s for s, m in stages if m] == ["input", "rig", "retarget", "library"]   # no reconstruct, no preview
+    assert result.capture_id == "2026-12-02T070000Z" and "reconstruction" not in result.quality
+    lib = Library.open(tmp_path / "lib")
+    record = json.loads((lib.latest("dee").path / "capture.json").read_text())
+    assert record["meta"]["source"] == {"file": "scan.ply"}
+    assert result.measurements["height_m"] == pytest.approx(subject.height, abs=1e-6)
+    assert not (lib.latest("dee").path / "preview.png").exists()
