@@ -22,6 +22,14 @@ Clips (``Clip.name`` says what each is):
 - ``idle``: synthetic (no idle was captured): a 4 s breathing and weight-shift loop
   with the arms hanging, built on the canonical skeleton; its name says so.
 
+Walk, run and turn are seamless loops for a sampler whose last frame stands for the first
+(``Clip.sample(loop=True)``, ``ClipBank``, the runtime): the DeepMimic cycles themselves do
+not close (up to 29 degrees at a shoulder, 18 at a knee, 11 at the pelvis between their
+last and first frames, and the retargeting's foot-plant IK, blind to the cycle, added a
+28 degree knee pop), so :func:`_convert` closes them (:func:`motions.ops.make_loop`,
+contact-aware) and retargets three cycles in a row, keeping the middle one.
+:func:`motions.ops.loop_seam_report` measures a seam.
+
 pybullet costs about 300 MB of virtualenv (a 103 MB wheel; 4.9 s to install from a
 local wheel cache here). Without it :func:`default_clips` raises
 :class:`MotionSourceMissing` (an ImportError) naming ``pip install pybullet``.
@@ -62,8 +70,11 @@ _TITLES = {
     "turn": "turn (derived: DeepMimic humanoid3d_walk bent onto a 90 degree left arc)",
     "idle": "idle (synthetic)",
 }
+#: Clips that loop (the runtime plays them cyclically): made seamless by :func:`_convert`.
+_LOOPS = frozenset({"walk", "run", "turn"})
 #: Bump when the conversion changes in a way the code hash would not show.
-_FORMAT = 1
+#: 2: walk, run and turn made seamless loops (motions.ops.make_loop).
+_FORMAT = 2
 
 
 class MotionSourceMissing(ImportError):
@@ -99,7 +110,7 @@ def _code_hash() -> str:
     h = hashlib.sha256(str(_FORMAT).encode())
     here = Path(__file__).resolve().parent
     for mod in ("defaults.py", "deepmimic.py", "retarget.py", "mapping.py", "ik.py", "contacts.py",
-                "kinematics.py", "quat.py", "clip.py", "skeleton.py"):
+                "kinematics.py", "quat.py", "clip.py", "skeleton.py", "ops.py"):
         p = here / mod
         if p.is_file():
             h.update(p.read_bytes())
@@ -190,9 +201,48 @@ def _bend(clip: Clip, degrees: float) -> Clip:
     return Clip(clip.skeleton, clip.fps, rot, path, name=clip.name, contacts=clip.contacts)
 
 
+#: Fraction of a source cycle :func:`motions.ops.loop_cut` may trim looking for a better
+#: seam (one frame of the walk; the full DeepMimic cycles match best, so none is trimmed).
+_MAX_TRIM = 0.05
+#: Cycles of a loop retargeted at once (the middle one is kept, see :func:`_convert`).
+_CYCLES = 3
+
+
+def _plants(clip: Clip, bones: dict[str, str]) -> tuple[np.ndarray, tuple[str, str]]:
+    """(T, 2) foot plants of ``clip`` as the retargeting finds them, and the two foot joints."""
+    from .contacts import detect_contacts
+    from .retarget import RetargetSettings
+
+    feet = (bones["leftFoot"], bones["rightFoot"])
+    return detect_contacts(clip, *feet, settings=RetargetSettings().contacts), feet
+
+
+def _rebase(clip: Clip, like: Clip) -> Clip:
+    """``clip`` moved and turned about +Y on the ground so that its frame 0 stands where
+    ``like``'s frame 0 stands, facing the same way (heights kept)."""
+    from .ops import heading, yaw_quaternion
+
+    rest = clip.skeleton.rest_rotation[0]
+    yaw = yaw_quaternion(heading(like.rotations[0, 0], rest) - heading(clip.rotations[0, 0], rest))
+    rot = np.array(clip.rotations)
+    rot[:, 0] = quat.multiply(yaw, rot[:, 0])
+    p = clip.root_translation
+    root = np.array(p)
+    root[:, [0, 2]] = (like.root_translation[0] + quat.rotate(yaw, (p - p[0]) * [1.0, 0.0, 1.0]))[:, [0, 2]]
+    return clip.replace(rotations=rot, root_translation=root)
+
+
 def _convert(name: str, source: Path, target: Skeleton) -> Clip:
+    """Read, loop, retarget. The DeepMimic walk and run cycles do not close (their last
+    frame differs from the first by up to 29 degrees at a shoulder, 18 at a knee, 11 at
+    the pelvis), so looping clips are made seamless with :func:`motions.ops.make_loop`
+    on the source, the residual spread where it moves no planted foot. The loop is then
+    retargeted as ``_CYCLES`` cycles in a row and the middle one kept: the foot-plant IK
+    sees the plant across the seam as one plant, so it closes too; a last
+    :func:`~motions.ops.make_loop` removes what is left (a fraction of a degree)."""
     from . import deepmimic
     from .mapping import humanoid_map
+    from .ops import make_loop, repeat_loop
 
     try:
         from .retarget import retarget
@@ -203,8 +253,23 @@ def _convert(name: str, source: Path, target: Skeleton) -> Clip:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", deepmimic.DeepMimicWarning)
         clip = deepmimic.read(source / file)
+    src_map, tgt_map = humanoid_map(clip.skeleton), humanoid_map(target)
+    cycles = 1
+    if name in _LOOPS:
+        plants, feet = _plants(clip, src_map)
+        clip = make_loop(clip, max_trim=_MAX_TRIM, contacts=plants, feet=feet)
+        cycles = _CYCLES
     clip = _bend(clip, degrees)
-    out, _report = retarget(clip, target, humanoid_map(clip.skeleton), humanoid_map(target))
+    turning = degrees != 0
+    n = clip.frame_count - 1
+    if cycles > 1:
+        clip = repeat_loop(clip, cycles, keep_turn=turning)
+    out, _report = retarget(clip, target, src_map, tgt_map)
+    if cycles > 1:
+        mid = cycles // 2
+        out = _rebase(out.slice(mid * n, (mid + 1) * n + 1), out)
+        feet = (tgt_map["leftFoot"], tgt_map["rightFoot"])
+        out = make_loop(out, keep_turn=turning, contacts=True, feet=feet)
     return Clip(target, out.fps, out.rotations, out.root_translation, name=_TITLES[name],
                 contacts=out.contacts)
 

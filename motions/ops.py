@@ -211,6 +211,386 @@ def apply_root_motion(clip: Clip, motion: RootMotion, start=None, start_heading:
                 contacts=clip.contacts)
 
 
+# -- loops -----------------------------------------------------------------------------------
+#
+# A looping sampler (Clip.sample(loop=True), ClipBank, the runtime's locomotion) takes a
+# clip's last frame to stand for its first: it plays frames 0 .. T-2 and wraps from frame
+# T-2 to frame 0 over one frame interval. A seamless loop therefore has its last frame
+# equal to its first (the pose; the root one stride further on) and changes across the wrap
+# as it does inside the clip (its velocity is continuous there too).
+
+
+def _log(q: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3), radians, of unit quaternions (..., 4) (the short arc)."""
+    q = np.where(q[..., 3:] < 0, -q, q)
+    s = np.linalg.norm(q[..., :3], axis=-1, keepdims=True)
+    w = q[..., 3:]
+    small = s < 1e-9
+    scale = np.where(small, 2.0 / np.maximum(w, 1e-12), 2.0 * np.arctan2(s, w) / np.where(small, 1.0, s))
+    return q[..., :3] * scale
+
+
+def _exp(r: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4) of rotation vectors (..., 3), radians."""
+    a = np.linalg.norm(r, axis=-1, keepdims=True)
+    k = np.where(a < 1e-9, 0.5 - a * a / 48.0, np.sin(a / 2) / np.where(a < 1e-9, 1.0, a))
+    return np.concatenate([r * k, np.cos(a / 2)], axis=-1)
+
+
+def _net_turn(clip: Clip) -> float:
+    """Radians about +Y the root's facing turns from the first to the last frame."""
+    h = heading(clip.rotations[[0, -1], 0], clip.skeleton.rest_rotation[0])
+    return float(np.angle(np.exp(1j * (h[1] - h[0]))))
+
+
+def _wrapped_first(clip: Clip, keep_turn: bool) -> np.ndarray:
+    """(J, 4) frame 0 as the frame after the last one: frame 0 itself, or with
+    ``keep_turn`` its root turned on by the clip's net heading change (the next cycle
+    of a turning loop carries on turning)."""
+    q = np.array(clip.rotations[0])
+    if keep_turn:
+        q[0] = quat.multiply(yaw_quaternion(_net_turn(clip)), q[0])
+    return q
+
+
+def _step_frames(clip: Clip, keep_turn: bool) -> np.ndarray:
+    """(T - 1,) radians: the heading frame of each step of the root (constant for a
+    straight loop; a linear ramp over the net turn with ``keep_turn``)."""
+    h0 = heading(clip.rotations[0, 0], clip.skeleton.rest_rotation[0])
+    n = clip.frame_count - 1
+    turn = _net_turn(clip) if keep_turn else 0.0
+    return float(h0) + turn * (np.arange(n) + 0.5) / n
+
+
+@dataclass(frozen=True, eq=False)
+class SeamReport:
+    """The loop seam of a clip as a looping sampler plays it (the last frame stands for
+    the first, see the note at the top of this section). Angles in degrees.
+
+    joints: (J,) joint names.
+    pop: (J,) rotation between the last frame and the first: an instantaneous jump at
+        the wrap (0 in a seamless loop).
+    seam_step: (J,) rotation from frame T-2 to frame 0, the change played over the
+        wrap's frame interval.
+    step_p95, step_median: (J,) 95th percentile and median of the per-frame changes
+        inside the clip (frame t to t + 1, t < T - 2).
+    seam_accel, accel_p95: (J,) degrees per frame: the largest change of the per-frame
+        rotation vector on either side of the wrap, and the 95th percentile inside.
+    root_height_jump: metres, the root's height at the last frame less the first.
+    root_velocity_jump: (3,) m/s, the root's velocity out of the wrap (frame 0 to 1)
+        less the velocity into it (frame T-2 to T-1), in the root's heading frame.
+    root_velocity_change_p95: m/s, 95th percentile of the root velocity's change from
+        one step to the next inside the clip.
+    """
+
+    joints: tuple[str, ...]
+    pop: np.ndarray
+    seam_step: np.ndarray
+    step_p95: np.ndarray
+    step_median: np.ndarray
+    seam_accel: np.ndarray
+    accel_p95: np.ndarray
+    root_height_jump: float
+    root_velocity_jump: np.ndarray
+    root_velocity_change_p95: float
+
+    def ratio(self, floor: float = 0.5) -> np.ndarray:
+        """(J,) seam step over the inside's 95th-percentile step (which is floored at
+        ``floor`` degrees, so joints that barely move do not divide by ~0)."""
+        return self.seam_step / np.maximum(self.step_p95, floor)
+
+    def worst(self) -> tuple[str, float, float]:
+        """(joint, seam step, its 95th-percentile step) of the joint with the largest ratio."""
+        j = int(np.argmax(self.ratio()))
+        return self.joints[j], float(self.seam_step[j]), float(self.step_p95[j])
+
+    def summary(self) -> str:
+        """One line: the worst pop and seam step, and the root's jumps."""
+        jp = int(np.argmax(self.pop))
+        joint, step, p95 = self.worst()
+        return (f"pop {self.pop[jp]:.1f} deg at {self.joints[jp]}; seam step {step:.1f} deg at {joint} "
+                f"(inside p95 {p95:.1f}); root height jump {self.root_height_jump * 1000:.1f} mm, "
+                f"velocity jump {np.linalg.norm(self.root_velocity_jump):.2f} m/s "
+                f"(inside p95 {self.root_velocity_change_p95:.2f})")
+
+
+def _steps(rotations: np.ndarray) -> np.ndarray:
+    """(T - 1, J, 3) radians: rotation vectors from each frame to the next, in the
+    joint's local frame (``q[t + 1] = q[t] exp(step[t])``)."""
+    return _log(quat.multiply(quat.conjugate(rotations[:-1]), rotations[1:]))
+
+
+def loop_seam_report(clip: Clip, keep_turn: bool = False) -> SeamReport:
+    """Measure how ``clip`` jumps where a looping sampler wraps it (:class:`SeamReport`).
+
+    keep_turn: the clip is a turning loop: its root's next cycle carries on from the
+        last frame's heading (the net turn is not a jump), as for a turn-in-place cycle.
+    Needs at least 4 frames.
+    """
+    t = clip.frame_count
+    if t < 4:
+        raise ClipError(f"loop_seam_report: a loop needs at least 4 frames, got {t}")
+    r = clip.rotations
+    first = _wrapped_first(clip, keep_turn)
+    played = np.concatenate([r[:-1], first[None]])             # frames 0 .. T-2, then frame 0 again
+    steps = _steps(played)                                       # (T-1, J, 3); the last is the wrap
+    mag = np.degrees(np.linalg.norm(steps, axis=-1))
+    acc = np.degrees(np.linalg.norm(np.diff(np.concatenate([steps, steps[:1]]), axis=0), axis=-1))
+    # acc[k] = step[k+1] - step[k]; acc[-2] and acc[-1] involve the wrap's step
+    pop = np.degrees(np.linalg.norm(_log(quat.multiply(quat.conjugate(r[-1]), first)), axis=-1))
+    root = clip.root_translation
+    frames = _step_frames(clip, keep_turn)
+    vel = quat.rotate(yaw_quaternion(-frames), np.diff(root, axis=0)) * clip.fps   # (T-1, 3)
+    dv = np.linalg.norm(np.diff(vel, axis=0), axis=-1)
+    return SeamReport(
+        joints=tuple(clip.skeleton.names), pop=frozen(pop), seam_step=frozen(mag[-1]),
+        step_p95=frozen(np.percentile(mag[:-1], 95, axis=0)), step_median=frozen(np.median(mag[:-1], axis=0)),
+        seam_accel=frozen(acc[-2:].max(axis=0)), accel_p95=frozen(np.percentile(acc[:-2], 95, axis=0)),
+        root_height_jump=float(root[-1, 1] - root[0, 1]), root_velocity_jump=frozen(vel[0] - vel[-1]),
+        root_velocity_change_p95=float(np.percentile(dv, 95)))
+
+
+#: Pose distance of :func:`loop_cut`: metres of root height that count as one radian.
+_HEIGHT_PER_RADIAN = 0.1
+
+
+def loop_cut(clip: Clip, max_trim: float = 0.1, window: int = 2, keep_turn: bool = False) -> tuple[int, int]:
+    """Cut points ``(start, end)`` where the clip's pose best matches itself, so that
+    frames ``start .. end`` (``end`` standing for ``start``) make the best loop.
+
+    max_trim: the largest fraction of the clip's frame intervals the cut may drop, from
+        the start and the end together (so at least ``1 - max_trim`` of the cycle is kept).
+    window: frames either side of the cut compared as well (the pose's motion matters,
+        not the pose alone, as in motion graphs, Kovar et al. 2002).
+    keep_turn: the root's heading is left out of the comparison (a turning loop).
+
+    The distance between frames a and b is the mean over joints and over the window of
+    the squared rotation angle (radians^2) between them, plus the squared root-height
+    difference at 0.1 m per radian. Of equally good cuts the one keeping more frames wins.
+    """
+    t = clip.frame_count
+    if t < 4:
+        raise ClipError(f"loop_cut: a loop needs at least 4 frames, got {t}")
+    if not 0 <= max_trim < 0.5:
+        raise ClipError(f"max_trim: must be a fraction within [0, 0.5), got {max_trim!r}")
+    if window < 0:
+        raise ClipError(f"window: must be >= 0 frames, got {window!r}")
+    m = int(np.floor(max_trim * (t - 1) + 1e-9))
+    if m == 0:
+        return 0, t - 1
+    r = np.array(clip.rotations)
+    if keep_turn:
+        h = heading(r[:, 0], clip.skeleton.rest_rotation[0])
+        r[:, 0] = quat.multiply(yaw_quaternion(-h), r[:, 0])
+    y = clip.root_translation[:, 1] / _HEIGHT_PER_RADIAN
+    s, e = np.meshgrid(np.arange(m + 1), np.arange(t - 1 - m, t), indexing="ij")
+    ok = (s + (t - 1 - e)) <= m
+    s, e = s[ok], e[ok]
+    total = np.zeros(len(s))
+    count = np.zeros(len(s))
+    for k in range(-window, window + 1):           # a loop over the window's few offsets
+        a, b = s + k, e + k
+        valid = (a >= 0) & (b <= t - 1) & (a < t) & (b >= 0)
+        ang = quat.angle_between(r[a[valid]], r[b[valid]])           # (n, J)
+        total[valid] += np.mean(ang ** 2, axis=-1) + (y[a[valid]] - y[b[valid]]) ** 2
+        count[valid] += 1
+    cost = total / count
+    best = np.flatnonzero(cost <= cost.min() * (1 + 1e-6) + 1e-12)
+    i = best[np.argmax((e - s)[best])]
+    return int(s[i]), int(e[i])
+
+
+def _parabola(n: int, into: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """(n + 1, ...) offsets over frames 0..n, zero at both ends, whose per-frame change
+    grows linearly so that it adds ``out - into`` to the change into the wrap less the
+    change out of it: ``K (u^2 - u) / 2``, u = i / n, K = (out - into) n^2 / (n - 1)."""
+    u = (np.arange(n + 1) / n).reshape((n + 1,) + (1,) * np.ndim(into))
+    return (out - into) * (n * n / max(n - 1, 1)) * (u * u - u) / 2
+
+
+def _held(clip: Clip, contacts: np.ndarray, feet) -> np.ndarray:
+    """(T - 1, J) bool: frame steps over which a foot that the joint moves (the joint is
+    the foot, an ancestor or a descendant of it) is planted at both ends."""
+    j = clip.skeleton.joint_count
+    par = clip.skeleton.parents
+    held = np.zeros((clip.frame_count - 1, j), dtype=bool)
+    planted = contacts[1:] & contacts[:-1]                        # (T-1, 2)
+    for k, foot in enumerate(feet):                               # a loop over the two feet
+        moved = np.zeros(j, dtype=bool)
+        a = foot
+        while a >= 0:                                             # the foot and its ancestors
+            moved[a] = True
+            a = par[a]
+        below = np.zeros(j, dtype=bool)
+        below[foot] = True
+        for c in range(j):                                        # parents come before children
+            below[c] |= par[c] >= 0 and below[par[c]]
+        held[:, moved | below] |= planted[:, k:k + 1]
+    return held
+
+
+def _ramps(held: np.ndarray, need: np.ndarray, cap: np.ndarray) -> np.ndarray:
+    """(n + 1, J) closure progress per joint, 0 at the first frame and 1 at the last.
+
+    held: (n, J) frame steps that must not move (a planted foot); need: (J,) radians of
+    residual to spread; cap: (J,) radians per frame the closure should not exceed.
+    The residual goes first into the joint's last free run of steps (so every plant
+    before it keeps its pose; a plant after it continues into frame 0, which the last
+    frame becomes), up to ``cap`` per step, then into its other free steps up to
+    ``cap``, then evenly into the rest. Without held steps the ramp is linear."""
+    n, j = held.shape
+    w = np.ones((n, j))
+    for k in range(j):                                            # a loop over joints
+        free = ~held[:, k]
+        if free.all() or not free.any() or need[k] <= 0:
+            continue
+        last = int(np.flatnonzero(free)[-1])
+        first = last
+        while first > 0 and free[first - 1]:
+            first -= 1
+        tiers = np.zeros((3, n), dtype=bool)
+        tiers[0, first:last + 1] = True
+        tiers[1] = free & ~tiers[0]
+        tiers[2] = ~free
+        left, rate = float(need[k]), np.zeros(n)
+        for i, tier in enumerate(tiers):                          # three tiers
+            size = int(tier.sum())
+            if size == 0:
+                continue
+            amount = left if i == 2 else min(left, cap[k] * size)
+            rate[tier] = amount / size
+            left -= amount
+        w[:, k] = rate
+    u = np.concatenate([np.zeros((1, j)), np.cumsum(w, axis=0)])
+    return u / u[-1]
+
+
+def make_loop(clip: Clip, max_trim: float = 0.0, window: int = 2, match_velocity: bool = False,
+              keep_turn: bool = False, contacts=None, feet=None, keep_facing: bool = True,
+              name: str | None = None) -> Clip:
+    """``clip`` made into a seamless loop (for a sampler whose last frame stands for the first).
+
+    1. Cut (``max_trim`` > 0): frames ``start .. end`` of :func:`loop_cut`, where the
+       clip's motion best matches itself.
+    2. Close ("loop closure"): the residual at the seam is spread over the cycle. Each
+       joint's rotation gets a right-multiplied offset ``exp(u[i] r)`` in its local frame
+       (tangent space), ``r`` the rotation vector from the last frame to the first and
+       ``u`` a ramp from 0 at the first frame to 1 at the last (linear in time), so the
+       last frame lands exactly on the first. The root's height is closed by the root's
+       ramp; its ground path (the stride) is kept.
+    3. With ``contacts`` ((T, 2) bool, left and right; ``True`` takes the clip's own) and
+       ``feet`` (the left and right foot joints, names or indices), a joint's ramp stays
+       flat while a foot it moves (the joint is the foot, above it or below it; the root
+       moves both) is planted: the residual goes into the joint's last run of unplanted
+       frames, at up to its median per-frame change, then its other unplanted frames, and
+       only then the planted ones. Every plant before that last run keeps its pose, and a
+       plant after it runs on into frame 0, which the last frame becomes; so the feet stay
+       planted as :mod:`motions.contacts` finds them.
+    match_velocity: also make the per-frame change across the wrap equal the change out
+        of it, by a parabola (zero at both ends) on every joint, the root's height and
+        the root's ground velocity (whose stride it keeps). It bends the velocity of the
+        whole cycle (a planted foot then slides), so it is off by default.
+    keep_turn: the clip is a turning loop: its root's net heading change is kept, and
+        the next cycle carries on from it.
+    keep_facing: keep the root's mean heading over the cycle, which closing a heading
+        drift would turn by about half the drift, by turning every frame's root about +Y
+        by the same angle: the cycle faces where it travels as before (a runtime that
+        moves a loop along its mean facing keeps it straight). This constant turn moves
+        planted feet about the root; retarget or re-plant afterwards, or pass False.
+
+    Contacts of the clip (when present) are cut with the frames, the last set to the first.
+    Returns a new clip of ``end - start + 1`` frames. Without ``match_velocity`` no joint
+    turns by more than its pop ``|r|`` (by ``u[i] |r|`` at frame i), and its per-frame
+    change alters by at most ``|r|`` times the ramp's largest step (``|r| / n`` linear).
+    """
+    if clip.frame_count < 4:
+        raise ClipError(f"make_loop: a loop needs at least 4 frames, got {clip.frame_count}")
+    s, e = loop_cut(clip, max_trim, window, keep_turn)
+    if contacts is True:
+        contacts = clip.contacts
+    if contacts is not None:
+        contacts = as_array(ClipError, "contacts", contacts, bool, (clip.frame_count, 2))[s:e + 1]
+        if feet is None or len(feet) != 2:
+            raise ClipError("feet: contacts need the (left, right) foot joints")
+        idx = clip.skeleton.index
+        try:
+            feet = [int(f) if isinstance(f, (int, np.integer)) else idx[f] for f in feet]
+        except KeyError as exc:
+            raise ClipError(f"feet: no joint {exc} in the skeleton") from None
+    c = clip.slice(s, e + 1)
+    n = c.frame_count - 1
+    r = c.rotations
+    first = _wrapped_first(c, keep_turn)
+    jump = _log(quat.multiply(quat.conjugate(r[-1]), first))            # (J, 3): r[-1] exp(jump) = first
+    if contacts is None:
+        u = np.broadcast_to((np.arange(n + 1) / n)[:, None], (n + 1, c.skeleton.joint_count))
+    else:
+        mag = np.linalg.norm(_steps(r), axis=-1)                         # (n, J) radians per frame
+        cap = np.maximum(np.median(mag, axis=0), np.radians(0.5))
+        u = _ramps(_held(c, contacts, feet), np.linalg.norm(jump, axis=-1), cap)     # (T, J)
+    offset = u[..., None] * jump
+    root = np.array(c.root_translation)
+    y = root[:, 1]
+    height = y + u[:, 0] * (y[0] - y[-1])
+    if match_velocity:
+        steps = _steps(r)
+        offset = offset + _parabola(n, steps[-1], steps[0])
+        dy = np.diff(y)
+        height = height + _parabola(n, np.asarray(dy[-1]), np.asarray(dy[0]))
+        frames = _step_frames(c, keep_turn)
+        step = quat.rotate(yaw_quaternion(-frames), np.diff(c.root_translation, axis=0))   # (n, 3)
+        ramp = np.diff(_parabola(n, step[-1], step[0]), axis=0)
+        ramp[:, 1] = 0.0
+        ground = np.cumsum(quat.rotate(yaw_quaternion(frames), step + ramp), axis=0)
+        root[1:, [0, 2]] = c.root_translation[0, [0, 2]] + ground[:, [0, 2]]
+    rot = quat.normalize(quat.multiply(r, _exp(offset)))
+    rot[-1] = first
+    if keep_facing:
+        rest = c.skeleton.rest_rotation[0]
+        mean = [np.angle(np.mean(np.exp(1j * heading(q[:-1, 0], rest)))) for q in (rot, r)]
+        rot[:, 0] = quat.multiply(yaw_quaternion(mean[1] - mean[0]), rot[:, 0])
+    root[:, 1] = height
+    root[-1, 1] = root[0, 1]
+    out_contacts = None
+    if c.contacts is not None:
+        out_contacts = np.array(c.contacts)
+        out_contacts[-1] = out_contacts[0]
+    return Clip(c.skeleton, c.fps, rot, root, name=name or c.name, contacts=out_contacts)
+
+
+def repeat_loop(clip: Clip, count: int, keep_turn: bool = False, name: str | None = None) -> Clip:
+    """``count`` cycles of a loop (last frame = first) played one after the other as one
+    clip of ``count * (T - 1) + 1`` frames: each cycle's root carries on from where the
+    previous one ended (one stride on, and with ``keep_turn`` turned by the net turn).
+    Useful to process a loop with tools that do not know it is cyclic (plants straddling
+    the seam become one), then :meth:`Clip.slice` one cycle from the middle."""
+    if count < 1:
+        raise ClipError(f"count: must be >= 1, got {count!r}")
+    n = clip.frame_count - 1
+    if n < 1:
+        raise ClipError("repeat_loop: a loop needs at least 2 frames")
+    turn = _net_turn(clip) if keep_turn else 0.0
+    r, p = clip.rotations, clip.root_translation
+    rel = (p - p[0]) * [1.0, 0.0, 1.0]
+    stride = rel[-1]
+    rots, roots = [], []
+    start = p[0] * [1.0, 0.0, 1.0]
+    for k in range(count):                          # a loop over a few cycles
+        yaw = yaw_quaternion(k * turn)
+        rk = np.array(r[:n] if k < count - 1 else r)
+        rk[:, 0] = quat.multiply(yaw, rk[:, 0])
+        pk = np.array(p[:n] if k < count - 1 else p)
+        pk[:, [0, 2]] = (start + quat.rotate(yaw, rel[:len(pk)]))[:, [0, 2]]
+        start = start + quat.rotate(yaw, stride)
+        rots.append(rk)
+        roots.append(pk)
+    contacts = None
+    if clip.contacts is not None:
+        contacts = np.concatenate([clip.contacts[:n]] * (count - 1) + [clip.contacts])
+    return Clip(clip.skeleton, clip.fps, np.concatenate(rots), np.concatenate(roots),
+                name=name or clip.name, contacts=contacts)
+
+
 # -- mirroring -------------------------------------------------------------------------------
 
 _SIDE_SWAPS = tuple((re.compile(p), r) for p, r in (

@@ -8,10 +8,11 @@ the per-frame path needs, once per skeleton:
   and the clip's mean heading; the pelvis keeps its swing) and are stacked with idle and
   jump in one :class:`motions.ops.ClipBank` (the numba sampler/blender), whose loop
   convention (the last frame stands for the first) matches the default cycles: their
-  planted feet repeat exactly one stride apart from the last frame to the first. (The
-  DeepMimic cycles carry a one-frame jump of up to 29 degrees at a hip or knee there and
-  at their half cycle, with the planted foot still; spreading it over the cycle, as a
-  loop fix would, made the planted feet slide by centimetres, so it is left as it is.)
+  planted feet repeat exactly one stride apart from the last frame to the first. The
+  default cycles are closed at build time (:func:`motions.ops.make_loop`, contact-aware:
+  the seam residual goes where the affected feet are not planted), so the loop seam is
+  within the clip's own per-frame change; the DeepMimic data's jump at its half cycle
+  (up to 28 degrees at an upper arm) is still there.
 - **Phase.** One gait phase in [0, 1) drives walk and run together (phase matching):
   phase 0 is the left foot's touch-down in both, so blending them never crosses legs.
 - **Root-motion tables.** The ground displacement of each cycle as a function of phase

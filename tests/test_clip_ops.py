@@ -10,8 +10,12 @@ from motions.ops import (
     apply_root_motion,
     blend,
     heading,
+    loop_cut,
+    loop_seam_report,
+    make_loop,
     mirror,
     mirror_pairs,
+    repeat_loop,
     resample,
     split_root_motion,
     yaw_quaternion,
@@ -352,3 +356,194 @@ def test_slice_and_replace():
         clip.slice(5, 5)
     with pytest.raises(ClipError, match=r"replace: unknown field\(s\) \['speed'\]"):
         clip.replace(speed=2)
+
+
+# -- loops ------------------------------------------------------------------------------------
+
+
+def cyclic_clip(sk, cycle=36, frames=None, fps=30.0, seed=0, amplitude=0.5, speed=1.2):
+    """A seamless loop of ``cycle`` frame intervals (``frames`` defaults to cycle + 1, the
+    last frame equal to the first): every joint's rotation vector a sum of sines of the
+    cycle's period and its second harmonic; the root walks along +Z at ``speed``, swaying
+    3 cm and bobbing 2 cm with the cycle."""
+    rng = np.random.default_rng(seed)
+    frames = cycle + 1 if frames is None else frames
+    phase = 2 * np.pi * np.arange(frames) / cycle
+    harmonic = rng.integers(1, 3, size=(sk.joint_count, 3))
+    offset = rng.uniform(0, 2 * np.pi, size=(sk.joint_count, 3))
+    rv = amplitude * np.sin(harmonic * phase[:, None, None] + offset)
+    rot = Rotation.from_rotvec(rv.reshape(-1, 3)).as_quat().reshape(frames, sk.joint_count, 4)
+    rot = quat.multiply(rot, sk.rest_rotation)
+    root = np.tile(sk.rest_translation[0], (frames, 1))
+    root[:, 0] += 0.03 * np.sin(phase)
+    root[:, 1] += 0.02 * np.sin(2 * phase)
+    root[:, 2] += speed * np.arange(frames) / fps
+    return Clip(sk, fps, rot, root, name="cycle")
+
+
+def drifted(clip, degrees=20.0, power=1.0, height=0.03, seed=1):
+    """``clip`` with a seam offset: each joint turned by ``u**power * degrees`` (u = 0 at
+    the first frame, 1 at the last) about its own random axis, the root raised by
+    ``u**power * height`` metres. Returns the clip and the (J, 3) axes."""
+    rng = np.random.default_rng(seed)
+    axes = rng.normal(size=(clip.skeleton.joint_count, 3))
+    axes /= np.linalg.norm(axes, axis=-1, keepdims=True)
+    u = (np.arange(clip.frame_count) / (clip.frame_count - 1)) ** power
+    turn = Rotation.from_rotvec((u[:, None, None] * np.radians(degrees) * axes).reshape(-1, 3))
+    rot = quat.multiply(clip.rotations, turn.as_quat().reshape(clip.rotations.shape))
+    root = np.array(clip.root_translation)
+    root[:, 1] += u * height
+    return clip.replace(rotations=rot, root_translation=root), axes
+
+
+def angles(a, b):
+    """Degrees between unit quaternions (..., 4) (atan2, exact near 0 unlike arccos)."""
+    d = quat.multiply(quat.conjugate(a), b)
+    return np.degrees(2 * np.arctan2(np.linalg.norm(d[..., :3], axis=-1), np.abs(d[..., 3])))
+
+
+def test_seam_report_of_a_seamless_loop_and_of_one_with_a_known_offset():
+    clean = cyclic_clip(canonical_skeleton())
+    r = loop_seam_report(clean)
+    assert r.pop.max() < 1e-6 and abs(r.root_height_jump) < 1e-12
+    assert np.all(r.seam_step <= 1.5 * r.step_p95 + 1e-9)   # the wrap changes as the inside does
+    assert np.linalg.norm(r.root_velocity_jump) <= 1.5 * r.root_velocity_change_p95
+    bad, _ = drifted(clean, degrees=20.0, height=0.03)
+    r = loop_seam_report(bad)
+    np.testing.assert_allclose(r.pop, 20.0, atol=1e-6)       # every joint pops by the offset
+    assert r.root_height_jump == pytest.approx(0.03, abs=1e-12)
+    joint, step, p95 = r.worst()
+    assert step > 1.5 * p95 and r.ratio().max() > 1.5 and joint in r.joints
+    assert "pop 20.0 deg" in r.summary()
+
+
+def test_make_loop_removes_a_known_seam_offset():
+    clean = cyclic_clip(canonical_skeleton())
+    bad, _ = drifted(clean, degrees=20.0, height=0.03)
+    fixed = make_loop(bad, keep_facing=False)
+    assert fixed.frame_count == clean.frame_count
+    # a linear drift is exactly what loop closure takes out: the clean loop comes back
+    assert angles(fixed.rotations, clean.rotations).max() < 1e-6
+    np.testing.assert_allclose(fixed.root_translation, clean.root_translation, atol=1e-12)
+    r, ref = loop_seam_report(fixed), loop_seam_report(clean)
+    assert r.pop.max() < 1e-6 and abs(r.root_height_jump) < 1e-12
+    np.testing.assert_allclose(r.seam_step, ref.seam_step, atol=1e-6)   # as the clean loop's wrap
+    assert np.all(r.seam_step <= 1.5 * r.step_p95)
+    # keep_facing (the default) turns the whole cycle about +Y back to the input's mean facing
+    facing = make_loop(bad)
+    sk = clean.skeleton
+
+    def mean_heading(clip):
+        return np.angle(np.mean(np.exp(1j * heading(clip.rotations[:-1, 0], sk.rest_rotation[0]))))
+
+    assert mean_heading(facing) == pytest.approx(mean_heading(bad), abs=1e-9)
+    assert abs(mean_heading(fixed) - mean_heading(bad)) > np.radians(1)
+    assert angles(facing.rotations[:, 1:], fixed.rotations[:, 1:]).max() < 1e-6
+    turn = quat.multiply(facing.rotations[:, 0], quat.conjugate(fixed.rotations[:, 0]))   # world-frame
+    assert np.abs(turn[:, [0, 2]]).max() < 1e-9 and np.ptp(turn[:, 1] * np.sign(turn[:, 3])) < 1e-9
+    assert loop_seam_report(facing).pop.max() < 1e-6
+
+
+def test_make_loop_leaves_the_inside_almost_unchanged():
+    clean = cyclic_clip(canonical_skeleton(), seed=3)
+    bad, _ = drifted(clean, degrees=20.0, power=2.0, seed=4)     # a drift bunched at the end
+    fixed = make_loop(bad, keep_facing=False)
+    n = fixed.frame_count - 1
+    r = loop_seam_report(fixed)
+    assert r.pop.max() < 1e-6
+    assert np.all(r.seam_step <= 1.5 * r.step_p95)
+    # bound stated by make_loop: frame i turns by u[i] * pop (here <= 20 degrees), and each
+    # per-frame change alters by at most pop / n
+    u = np.arange(n + 1) / n
+    moved = angles(fixed.rotations, bad.rotations)
+    assert np.all(moved <= 20.0 * u[:, None] + 1e-6)
+    step_bad = angles(bad.rotations[:-1], bad.rotations[1:])
+    step_fixed = angles(fixed.rotations[:-1], fixed.rotations[1:])
+    assert np.abs(step_fixed - step_bad).max() <= 20.0 / n + 1e-6
+    # and the result is within (u - u^2) * 20 <= 5 degrees of the clean loop
+    assert angles(fixed.rotations, clean.rotations).max() <= 5.0 + 1e-6
+
+
+def test_make_loop_can_match_the_velocity_across_the_wrap():
+    clean = cyclic_clip(canonical_skeleton(), seed=5)
+    n = clean.frame_count - 1
+    u = np.arange(n + 1) / n
+    root = np.array(clean.root_translation)
+    root[:, 0] += 0.5 * (u * u - u)                              # sideways: 0.5 m/s kink at the wrap
+    kinked = clean.replace(root_translation=root)
+    before = loop_seam_report(kinked)
+    assert before.pop.max() < 1e-6 and np.linalg.norm(before.root_velocity_jump) > 0.4
+    plain = make_loop(kinked)
+    assert np.linalg.norm(loop_seam_report(plain).root_velocity_jump) > 0.4   # closure alone keeps it
+    fixed = make_loop(kinked, match_velocity=True)
+    after = loop_seam_report(fixed)
+    assert np.linalg.norm(after.root_velocity_jump) < 1e-6
+    np.testing.assert_allclose(fixed.root_translation[-1] - fixed.root_translation[0],
+                               kinked.root_translation[-1] - kinked.root_translation[0], atol=1e-12)
+    np.testing.assert_allclose(fixed.root_translation, clean.root_translation, atol=1e-9)
+    assert after.pop.max() < 1e-6 and np.all(after.seam_accel <= 1.5 * after.accel_p95 + 1e-6)
+
+
+def test_make_loop_keeps_planted_feet_where_they_were():
+    sk = canonical_skeleton()
+    bad, _ = drifted(cyclic_clip(sk, seed=6), degrees=15.0)
+    contacts = np.zeros((bad.frame_count, 2), bool)
+    contacts[10:17, 0] = True                                    # left planted over frames 10..16
+    contacts[22:29, 1] = True                                    # right over 22..28
+    feet = [sk.index["leftFoot"], sk.index["rightFoot"]]
+
+    def feet_at(clip):
+        return kinematics.forward_kinematics(sk, clip.rotations, clip.root_translation)[:, feet][..., :3, 3]
+
+    aware = make_loop(bad, contacts=contacts, feet=("leftFoot", "rightFoot"), keep_facing=False)
+    blind = make_loop(bad, keep_facing=False)
+    assert loop_seam_report(aware).pop.max() < 1e-6
+    p, pa, pb = feet_at(bad), feet_at(aware), feet_at(blind)
+    for k, frames in ((0, slice(10, 17)), (1, slice(22, 29))):
+        assert np.abs(pa[frames, k] - p[frames, k]).max() < 1e-9  # the plants are untouched
+        assert np.abs(pb[frames, k] - p[frames, k]).max() > 0.01  # which a plain ramp is not
+    assert aware.contacts is None
+    withc = make_loop(bad.replace(contacts=contacts), contacts=True, feet=feet)
+    assert withc.contacts.shape == contacts.shape and np.array_equal(withc.contacts[-1], contacts[0])
+    with pytest.raises(ClipError, match="feet: contacts need"):
+        make_loop(bad, contacts=contacts)
+
+
+def test_loop_cut_finds_the_cycle_in_a_longer_clip():
+    sk = canonical_skeleton()
+    long = cyclic_clip(sk, cycle=30, frames=35, seed=7)           # a cycle and 4 frames more
+    s, e = loop_cut(long, max_trim=0.2)
+    assert e - s == 30
+    assert angles(long.rotations[s], long.rotations[e]).max() < 1e-6
+    fixed = make_loop(long, max_trim=0.2)
+    assert fixed.frame_count == 31 and loop_seam_report(fixed).pop.max() < 1e-6
+    assert angles(fixed.rotations, long.rotations[s:e + 1]).max() < 1e-6
+    assert loop_cut(long, max_trim=0.0) == (0, 34)
+    with pytest.raises(ClipError, match="max_trim"):
+        loop_cut(long, max_trim=0.7)
+    with pytest.raises(ClipError, match="at least 4 frames"):
+        make_loop(long.slice(0, 3))
+
+
+@pytest.mark.parametrize("turn", [0.0, 0.6])
+def test_repeat_loop_carries_each_cycle_on(turn):
+    sk = canonical_skeleton()
+    clip = cyclic_clip(sk, cycle=20, seed=8)
+    n = clip.frame_count - 1
+    rot = np.array(clip.rotations)
+    rot[:, 0] = quat.multiply(yaw_quaternion(turn * np.arange(n + 1) / n), rot[:, 0])
+    clip = clip.replace(rotations=rot)
+    if turn:
+        assert loop_seam_report(clip).pop[0] > 30 and loop_seam_report(clip, keep_turn=True).pop[0] < 1e-6
+    long = repeat_loop(clip, 3, keep_turn=bool(turn))
+    assert long.frame_count == 3 * n + 1
+    h = np.unwrap(heading(long.rotations[:, 0], sk.rest_rotation[0]))
+    h0 = np.unwrap(heading(clip.rotations[:, 0], sk.rest_rotation[0]))
+    np.testing.assert_allclose(h[n:2 * n + 1] - h0, turn, atol=1e-9)
+    mid = long.slice(n, 2 * n + 1)
+    stride = (clip.root_translation[-1] - clip.root_translation[0]) * [1, 0, 1]
+    np.testing.assert_allclose(mid.root_translation[0], clip.root_translation[0] + stride, atol=1e-12)
+    np.testing.assert_allclose(mid.root_translation[:, 1], clip.root_translation[:, 1], atol=1e-12)
+    assert angles(mid.rotations[:, 1:], clip.rotations[:, 1:]).max() < 1e-9
+    with pytest.raises(ClipError, match="count"):
+        repeat_loop(clip, 0)

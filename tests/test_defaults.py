@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import sys
+import warnings
 
 import numpy as np
 import pytest
 
-from motions import canonical_skeleton, defaults, forward_kinematics, quat
+from motions import canonical_skeleton, defaults, detect_contacts, forward_kinematics, quat
+from motions.ops import loop_seam_report
 
 
 @pytest.fixture(scope="module")
@@ -114,3 +116,68 @@ def test_without_pybullet_the_error_says_how_to_install_it(monkeypatch, tmp_path
     with pytest.raises(defaults.MotionSourceMissing, match="pip install pybullet"):
         defaults.default_clips(tmp_path)
     assert issubclass(defaults.MotionSourceMissing, ImportError)
+
+
+# -- loops ------------------------------------------------------------------------------------
+
+
+def _unlooped(name):
+    """``name`` converted as it was before its loop was closed: the DeepMimic source
+    (bent for the turn) retargeted as it is."""
+    from motions import deepmimic
+    from motions.mapping import humanoid_map
+    from motions.retarget import retarget
+
+    file, degrees = defaults._SOURCES[name]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", deepmimic.DeepMimicWarning)
+        src = defaults._bend(deepmimic.read(defaults.motion_source_dir() / file), degrees)
+    target = canonical_skeleton()
+    return retarget(src, target, humanoid_map(src.skeleton), humanoid_map(target))[0]
+
+
+def _runtime_contacts(clip):
+    """Foot contacts as the crowd runtime finds them (its AnimationSettings thresholds)."""
+    return detect_contacts(clip, "leftFoot", "rightFoot", speed_threshold=0.35, height_threshold=0.05)
+
+
+@pytest.mark.parametrize("name, keep_turn", [("walk", False), ("run", False), ("turn", True)])
+def test_the_cycles_loop_without_a_seam(clips, name, keep_turn):
+    before = loop_seam_report(_unlooped(name), keep_turn=keep_turn)
+    assert before.pop.max() > 20 and before.ratio().max() > 1.5   # the DeepMimic cycles do not close
+    r = loop_seam_report(clips[name], keep_turn=keep_turn)
+    assert r.pop.max() < 1e-3, r.summary()
+    # every joint changes across the wrap as it does inside the cycle (its 95th percentile,
+    # floored at 0.5 degree for joints that hardly move)
+    assert np.all(r.ratio() <= 1.5), r.summary()
+    assert abs(r.root_height_jump) < 1e-4
+    assert np.linalg.norm(r.root_velocity_jump) <= 1.5 * r.root_velocity_change_p95
+
+
+@pytest.mark.parametrize("name", ["walk", "run", "turn"])
+def test_closing_the_loop_keeps_stride_cadence_and_plants(clips, name):
+    old, new = _unlooped(name), clips[name]
+
+    def stride(clip):
+        d = clip.root_translation[-1] - clip.root_translation[0]
+        return np.hypot(d[0], d[2])
+
+    assert stride(new) == pytest.approx(stride(old), rel=0.03)
+    assert new.duration == pytest.approx(old.duration, rel=0.03)          # the cadence
+    a, b = _runtime_contacts(old), _runtime_contacts(new)
+    assert np.abs(a.sum(axis=0) - b.sum(axis=0)).max() <= 2, (a.sum(axis=0), b.sum(axis=0))
+    onset = [int(np.flatnonzero(c[:, 0] & ~np.roll(c[:, 0], 1))[0]) for c in (a, b)]
+    assert abs(onset[0] - onset[1]) <= 1                                  # the runtime's phase 0
+    # the plants the retargeting's IK held stay still
+    s = new.skeleton
+    p = forward_kinematics(s, new.rotations, new.root_translation)[:, [s.index["leftFoot"], s.index["rightFoot"]]]
+    step = np.linalg.norm(np.diff(p[..., :3, 3], axis=0), axis=-1)            # (T-1, 2) metres
+    held = new.contacts[1:] & new.contacts[:-1]
+    assert held.sum(axis=0).min() >= 1
+    assert step[held].max() < 1e-3
+
+
+def test_the_format_version_is_in_the_cache_key(monkeypatch):
+    key = defaults._code_hash()
+    monkeypatch.setattr(defaults, "_FORMAT", defaults._FORMAT + 1)
+    assert defaults._code_hash() != key
