@@ -22,7 +22,11 @@ Stages (each timed; those over a second show a tqdm bar on stderr):
    turns of the key poses (:data:`capture.subjects.NOMINAL_YAW`) about the y axis: rigid,
    then piecewise rigid over body parts when a part segmentation is derivable
    (``registration.estimate_body_parts``, when that module provides it).
-5. ``surface``: Poisson mesh and texture blending (:func:`capture.surface.build_mesh`).
+5. ``surface``: Poisson mesh and texture blending (:func:`capture.surface.build_mesh`),
+   each view carrying its free space (silhouette and depth, and the camera-to-world
+   transform of each body part under the piecewise result): where Poisson would span a
+   gap nobody saw into (between the legs) with surface some view saw as empty, visual-hull
+   points on that view's silhouette close each limb instead.
 6. ``write``: MESH.ply (binary, vertex colours, metres, world frame) and the JSON report,
    each written to a temporary name and renamed; nothing is left behind on failure.
 
@@ -75,11 +79,18 @@ class ReconstructSettings:
         keeps the upper body and drops the legs (measured on the parametric human).
         Clutter is still cut by the capture cylinder and anything 0.5 m apart.
     registration: :class:`capture.registration.RegistrationSettings` (rigid), with the
-        observed contour offset 1.5 px instead of 0.5: a Kinect v1 loses the readings at
+        observed contour offset 2.5 px instead of 0.5: a Kinect v1 loses the readings at
         grazing angles (over 70 degrees), so its silhouettes, raw or fused, lie about
-        5 mm (1.5 px at 290 px focal length, 1 m) inside the true outline (measured on the
-        simulated sensor: fused front scans -1.5 px, profiles -2.5 px); with 0.5 px the
-        registered key poses of a still subject are 6-12 mm off, with 1.5 px 2-4 mm.
+        5-8 mm (1.5-2.5 px at 290 px focal length, 1 m) inside the true outline (measured
+        on the simulated sensor: fused front scans -1.5 px, profiles -2.5 px); with 0.5 px
+        the registered key poses of a still subject are 6-12 mm off, with 1.5 px 2-4 mm.
+        With 1.5 px the back scan still sits 4 mm too close to the front one (its points'
+        signed distance to the true surface, median: -4.2 mm on the parametric human,
+        -3.9 mm on the MakeHuman body; the front's +0.7 mm): the body came out thin. Full
+        configuration, mean / p95 / median mm, 1.5 px -> 2.5 px: moving human 2.63 / 7.33
+        / 2.01 -> 2.24 / 7.00 / 1.49, MakeHuman 2.51 / 8.25 / 1.71 -> 2.13 / 8.24 / 1.14
+        (2.0 px halfway); reduced configuration 5.03 / 12.8 -> 4.50 / 10.4 and 4.66 / 9.7
+        -> 4.12 / 10.7.
     piecewise: "auto" (piecewise-rigid refinement when a part segmentation is derivable),
         "on" (required: an error when it is not), "off".
     piecewise_settings: :class:`capture.registration.PiecewiseSettings`, with the prior that
@@ -89,6 +100,12 @@ class ReconstructSettings:
         full configuration, mean / p95 surface error in mm: still subject rigid only
         1.88 / 9.06, piecewise default 3.34 / 11.05, prior 3x 2.43 / 7.05; subject moving
         between poses rigid 4.48 / 16.6, default 3.18 / 9.16, 3x 2.91 / 8.04 (4 mm cells).
+        With free-space carving (3.3 mm cells, benchmarks/accuracy_full.py): moving human
+        prior 1x 3.05 / 9.48, 2x 2.74 / 7.91, 3x 2.63 / 7.33, limbs 1x with the torso 3x
+        (``root_prior_weight``) 2.85 / 8.51; MakeHuman body 1x 2.32 / 4.49, 3x 2.51 /
+        8.25, limbs 1x torso 3x 2.26 / 4.55 (its hands, 7.8 mm mean at 3x, follow their
+        4-degree arm motion better with a weaker prior; the human's torso, bent by its
+        spine's sway, drifts).
     registration_focal: registration runs on every n-th pixel of the super-resolution
         scans, n chosen so the focal length comes nearest this (290 px: half a 640x480
         Kinect's; its cost grows with the points, its accuracy comes from the thousands
@@ -115,7 +132,7 @@ class ReconstructSettings:
     fusion: FusionSettings = field(default_factory=FusionSettings)
     ground: GroundSettings = field(default_factory=lambda: GroundSettings(link_distance=0.5))
     registration: reg.RegistrationSettings = field(default_factory=lambda: reg.RegistrationSettings(
-        contours=reg.ContourSettings(observed_offset_px=1.5)))
+        contours=reg.ContourSettings(observed_offset_px=2.5)))
     piecewise: str = "auto"
     piecewise_settings: reg.PiecewiseSettings = field(default_factory=lambda: reg.PiecewiseSettings(
         prior_weight=3.0))
@@ -402,8 +419,8 @@ def reconstruct(session_dir, out_mesh, settings: ReconstructSettings = Reconstru
             if piece is None:
                 views.append(view_points(scan, settings=s.surface))
             else:
-                wp, rots = _piecewise_points(piece, k, scan, regres["low"][k], regres["stride"])
-                views.append(view_points(scan, wp, rots, s.surface))
+                tf, index = _piecewise_points(piece, k, scan, regres["low"][k], regres["stride"])
+                views.append(view_points(scan, settings=s.surface, transforms=tf, point_transform=index))
         return build_mesh(views, s.surface if s.progress else replace(s.surface, progress=False))
 
     mesh: SurfaceResult = stages.run("surface", surface)
@@ -481,19 +498,17 @@ def _register(scans: dict[str, RangeScan], s: ReconstructSettings) -> dict:
 
 
 def _piecewise_points(piece, k: int, scan: RangeScan, low: RangeScan, stride: int):
-    """World points and per-point rotations of a full-resolution scan under a piecewise
-    result computed on its subsampled version: each pixel takes the label of the
-    subsampled pixel it belongs to (unlabelled: the root part, as the result does)."""
+    """The camera-to-world transforms ``(P, 4, 4)`` of a full-resolution scan's parts under
+    a piecewise result computed on its subsampled version, and the part ``(N,)`` of each
+    valid pixel: the label of the subsampled pixel it belongs to (unlabelled: the root
+    part, as the result does)."""
     h2, w2 = low.shape
     lab_low = np.full(h2 * w2, -1, np.int64)
     lab_low[low.pixel_index] = piece.labels[k]
     lab_low = lab_low.reshape(h2, w2)
     r, c = np.divmod(scan.pixel_index, scan.shape[1])
     lab = lab_low[np.minimum(r // stride, h2 - 1), np.minimum(c // stride, w2 - 1)]
-    m = piece.part_transforms[k][np.maximum(lab, 0)] @ scan.pose
-    p = scan.points("camera")
-    world = np.einsum("nij,nj->ni", m[:, :3, :3], p) + m[:, :3, 3]
-    return world, m[:, :3, :3]
+    return piece.part_transforms[k] @ scan.pose, np.maximum(lab, 0)
 
 
 def _ground_summary(g, kept: RangeScan, stride: int) -> dict:

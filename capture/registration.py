@@ -213,6 +213,9 @@ class PiecewiseSettings:
         result (its rotation in radians times ``part_scale``, and the displacement of its
         joint in metres): it keeps parts without contour evidence in place and stops
         unobservable motions (a limb's twist about its own axis) from drifting.
+    root_prior_weight: the prior's weight on the root part (the torso) instead, or None
+        (the same): the rigid registration already placed the root, a correction of it
+        only moves the whole scan, while a limb moves on its own between key poses.
     part_scale: metres; converts a part's rotation to a displacement for the prior.
     label_max_distance: labels propagate to points at most this far (metres) from a
         labelled point; farther points stay unlabelled and pair with nothing.
@@ -221,11 +224,19 @@ class PiecewiseSettings:
 
     joint_weight: float = 20.0
     prior_weight: float = 1.0
+    root_prior_weight: float | None = None
     part_scale: float = 0.3
     label_max_distance: float = 0.15
     registration: RegistrationSettings = field(default_factory=lambda: RegistrationSettings(
         max_distance_px=(12.0, 3.0), anneal_iterations=6, max_iterations=25, min_iterations=8,
         tolerance_rad=float(np.radians(0.05)), tolerance_m=2e-4))
+
+    def part_priors(self, n_parts: int) -> np.ndarray:
+        """(P,) the prior's weight per part (the root first)."""
+        w = np.full(n_parts, self.prior_weight, np.float64)
+        if self.root_prior_weight is not None:
+            w[0] = self.root_prior_weight
+        return w
 
 
 # --------------------------------------------------------------------------- results
@@ -924,7 +935,9 @@ class _JointTerms:
     """Joint-connection and prior residuals of the piecewise problem (metres)."""
 
     def __init__(self, parts: BodyParts, part_g: np.ndarray, pivots: np.ndarray, n_parts: int,
-                 weight: float, damping: float, part_scale: float):
+                 weight: float, damping, part_scale: float):
+        """damping: the prior's weight, one for all parts or one per parameter block
+        ``(K - 1) * P`` (scan k >= 1, part p at ``(k - 1) * P + p``)."""
         from scipy.spatial.transform import Rotation
 
         # The prior holds each part's *total* correction near identity (the rigid result):
@@ -945,7 +958,7 @@ class _JointTerms:
         self.pivots = pivots
         self.nb = len(pivots)
         self.wj = weight
-        self.wd = damping
+        self.wd = np.broadcast_to(np.asarray(damping, np.float64), (self.nb,))
         self.scale = part_scale
 
     def _moved(self, x, blk, p):
@@ -959,7 +972,7 @@ class _JointTerms:
         qb, _ = self._moved(x, self.bp, self.b)
         xb = x.reshape(self.nb, 6)
         damp = np.concatenate([(xb[:, :3] + self.rot_cur) * self.scale, xb[:, 3:] + self.off_cur],
-                              axis=1) * self.wd
+                              axis=1) * self.wd[:, None]
         return np.concatenate([(self.wj * (qa - qb)).ravel(), damp.ravel()])
 
     def jac(self, x: np.ndarray):
@@ -977,7 +990,7 @@ class _JointTerms:
             ri.append(rr.ravel())
             ci.append(cc.ravel())
             vals.append(j.ravel())
-        d = np.tile(np.r_[np.full(3, self.scale), np.ones(3)] * self.wd, self.nb)
+        d = np.tile(np.r_[np.full(3, self.scale), np.ones(3)], self.nb) * np.repeat(self.wd, 6)
         ri.append(3 * n + np.arange(6 * self.nb))
         ci.append(np.arange(6 * self.nb))
         vals.append(d)
@@ -1040,7 +1053,8 @@ def register_piecewise(scans, rigid, parts: BodyParts, settings: PiecewiseSettin
             pp = np.tile(np.arange(p_n), k_n - 1)
             g = part_g[kk, pp]
             pivots = np.einsum("nij,nj->ni", g[:, :3, :3], parts.joints[pp]) + g[:, :3, 3]
-            extra = _JointTerms(parts, part_g, pivots, p_n, ps.joint_weight, ps.prior_weight, ps.part_scale)
+            priors = np.tile(ps.part_priors(p_n), k_n - 1)
+            extra = _JointTerms(parts, part_g, pivots, p_n, ps.joint_weight, priors, ps.part_scale)
             prob = _Problem(pairs, np.ones(len(pairs)), pivots, s.residual, extra)
             zero = np.zeros(nb * 6)
             prob.w = _huber_weights(prob.distances(zero), pairs.scale, s.huber_px)

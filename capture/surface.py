@@ -11,7 +11,17 @@ outward normals, colours with a reliability weight, the camera they were seen fr
    depth 9 by default), then **density trimming**: vertices whose Poisson density is in
    the lowest ``trim_quantile`` *and* that lie farther than ``trim_distance`` from every
    input point are the surface Poisson invented where there was no data (bulges); they
-   go, and the holes they leave are closed again with flat fans (trimesh). Vertices below
+   go, and the holes they leave are closed again with flat fans (trimesh). **Free-space
+   carving**: nobody sees the inner thighs or the gap between legs that nearly touch,
+   and Poisson spans such gaps with a web (3-5 cm from the true surface; on the
+   MakeHuman body it was the 95th-percentile error). Every view also saw where the body
+   is *not* (outside its silhouette, in front of its depth): a coarse Poisson
+   (``carve_cell``) finds the invented surface (farther than ``trim_distance`` from the
+   data) that some view saw as free space, those points are moved onto that view's
+   silhouette cone as oriented "visual hull" points, and the final Poisson, given them
+   too, closes each limb along its silhouette (:func:`_hull_points`, ``carve_rounds``
+   times). Invented vertices still in free space after it go as the trimmed ones do
+   (``carve``, :class:`FreeSpace`). Vertices below
    the floor are moved up onto it (the crop keeps the surface closed). Poisson's marching
    cubes makes a few non-manifold edges where two sheets nearly touch (a hand at the
    hip): the faces around them go too, every hole left is closed the same way, and only
@@ -38,7 +48,7 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -79,6 +89,21 @@ class SurfaceSettings:
     color_angle_power: viewing-angle weight ``cos(theta) ** power``.
     color_max_distance: a scan point colours vertices within this distance (8 mm).
     color_neighbours: scan points per view considered for each vertex.
+    carve: free-space carving (module doc, step 2) where the views carry their
+        :class:`FreeSpace`. A point is in free space when some view saw a surface at
+        least carve_depth (2 cm) farther along the ray through it, or when it projects
+        carve_silhouette_px (6 pixels of the view's image, 6 mm at 1.2 m in the
+        2x super-resolution scan of a 640x480 Kinect, whose silhouettes lie 1.5-2.5
+        sensor pixels inside the true outline) or more outside the view's silhouette. Only surface farther
+        than ``trim_distance`` from every scan point is carved (what Poisson invented,
+        never what a view saw), and nothing lower than carve_min_height (5 cm) above
+        the floor (ground removal takes the pixels near the floor off every silhouette).
+        carve_neighbour: a point farther than this (10 cm) from a view's points goes
+        into its camera by the view's first transform (the root part's). carve_cell:
+        the Poisson cell size (8 mm) of the coarse surface that finds where Poisson
+        would invent surface in free space (:func:`_hull_points`); carve_rounds: how
+        many times (2) it is rebuilt with the hull points found so far (one round
+        leaves about a third of the webbing between the legs).
     min_points: fewer merged points than this is an error.
     threads: Poisson threads (-1: all cores).
     progress: print stage progress (tqdm) on stderr.
@@ -99,13 +124,20 @@ class SurfaceSettings:
     color_angle_power: float = 2.0
     color_max_distance: float = 0.008
     color_neighbours: int = 4
+    carve: bool = True
+    carve_depth: float = 0.02
+    carve_silhouette_px: float = 6.0
+    carve_min_height: float = 0.05
+    carve_neighbour: float = 0.1
+    carve_cell: float = 0.008
+    carve_rounds: int = 2
     min_points: int = 1000
     threads: int = -1
     progress: bool = True
 
     def __post_init__(self):
         for name in ("point_spacing", "poisson_scale", "trim_distance", "sole_height", "sole_spacing",
-                     "color_max_distance"):
+                     "color_max_distance", "carve_depth", "carve_silhouette_px"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise SurfaceError(f"surface settings: {name} must be > 0, got {v}")
@@ -121,11 +153,42 @@ class SurfaceSettings:
     @classmethod
     def fast(cls, **kw) -> SurfaceSettings:
         """A reduced configuration for tests: 7 mm cells (about octree depth 8 for a
-        person), 4 mm points, no progress."""
-        return cls(**({"cell_size": 0.007, "point_spacing": 0.004, "progress": False} | kw))
+        person), 4 mm points, 12 mm cells for the carving's coarse surface, no progress."""
+        base = {"cell_size": 0.007, "point_spacing": 0.004, "carve_cell": 0.012, "progress": False}
+        return cls(**(base | kw))
 
     def to_json(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
+
+
+#: Pixel stride of the points that pick a view's transform for carving (:class:`FreeSpace`).
+FREE_SPACE_SAMPLE_PX = 4
+
+
+@dataclass(frozen=True, eq=False)
+class FreeSpace:
+    """What one view saw as empty space, for carving (module doc, step 2).
+
+    depth: (H, W) float32 metres, the view's subject depth (0 = none); silhouette_px:
+        (H, W) float32, each pixel's distance in pixels to the nearest subject pixel
+        (0 on the subject), and nearest_px (H, W) int32 the flat index (row * W +
+        column) of that pixel; intrinsics: the view's pinhole camera.
+    transforms: (T, 4, 4) camera-to-world transforms; point_transform: (N,) which one
+        carried each of the view's points into the world (one per body part under a
+        piecewise-rigid registration, the root first, else one). A vertex is taken into
+        the view's camera by the transform of the view's point nearest to it, among
+        ``sample`` (M,): the indices of the points on every
+        :data:`FREE_SPACE_SAMPLE_PX`-th row and column (a few millimetres apart pick the
+        part as well and keep the queries fast).
+    """
+
+    depth: np.ndarray
+    silhouette_px: np.ndarray
+    nearest_px: np.ndarray
+    intrinsics: object
+    transforms: np.ndarray
+    point_transform: np.ndarray
+    sample: np.ndarray
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,6 +198,7 @@ class ViewPoints:
     points, normals: (N, 3) world positions and unit normals facing the camera.
     colours: (N, 3) uint8; color_weight: (N,) reliability in [0, 1] (0 at silhouettes).
     camera: (3,) the camera centre in the world; name: for messages.
+    free_space: the view's :class:`FreeSpace` (None: the view does not carve).
     """
 
     name: str
@@ -143,6 +207,7 @@ class ViewPoints:
     colours: np.ndarray
     color_weight: np.ndarray
     camera: np.ndarray
+    free_space: FreeSpace | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -192,14 +257,28 @@ class SurfaceResult:
 
 def view_points(scan: RangeScan, world_points: np.ndarray | None = None,
                 point_rotations: np.ndarray | None = None,
-                settings: SurfaceSettings = SurfaceSettings()) -> ViewPoints:
+                settings: SurfaceSettings = SurfaceSettings(), transforms: np.ndarray | None = None,
+                point_transform: np.ndarray | None = None) -> ViewPoints:
     """A scan's valid pixels as :class:`ViewPoints`: world points (by default through the
     scan's pose; ``world_points`` (N, 3) overrides them, e.g. piecewise-rigid corrected,
-    with ``point_rotations`` (N, 3, 3) camera-to-world rotations for their normals), the
-    colour weight eroded at silhouette and depth edges (``color_erode_px``) and scaled by
-    the viewing angle and range."""
+    with ``point_rotations`` (N, 3, 3) camera-to-world rotations for their normals; or
+    ``transforms`` (T, 4, 4) camera-to-world with ``point_transform`` (N,) the one of each
+    valid pixel), the colour weight eroded at silhouette and depth edges
+    (``color_erode_px``) and scaled by the viewing angle and range, and the view's
+    :class:`FreeSpace`."""
     n_cam = scan.camera_normals()
     p_cam = scan.points("camera")
+    if transforms is not None:
+        transforms = np.asarray(transforms, np.float64).reshape(-1, 4, 4)
+        point_transform = np.asarray(point_transform, np.int64)
+        if point_transform.shape != (len(p_cam),):
+            raise SurfaceError(f"view {scan.name!r}: {point_transform.shape} transform indices for "
+                               f"{len(p_cam)} valid pixels")
+        m = transforms[point_transform]
+        world_points = np.einsum("nij,nj->ni", m[:, :3, :3], p_cam) + m[:, :3, 3]
+        point_rotations = m[:, :3, :3]
+    else:
+        transforms, point_transform = scan.pose[None], np.zeros(len(p_cam), np.int64)
     if world_points is None:
         pts = scan.points("world")
         nrm = n_cam @ scan.pose[:3, :3].T
@@ -228,7 +307,70 @@ def view_points(scan: RangeScan, world_points: np.ndarray | None = None,
         weight = np.zeros(len(pts))
     else:
         colours = scan.colour.reshape(-1, 3)[scan.pixel_index]
-    return ViewPoints(scan.name, pts[good], nrm[good], colours[good], weight[good], scan.pose[:3, 3].copy())
+    dist, (nr, nc) = ndimage.distance_transform_edt(~valid, return_indices=True)
+    r, c = np.divmod(scan.pixel_index[good], valid.shape[1])
+    free = FreeSpace(depth=scan.depth * valid, silhouette_px=dist.astype(np.float32),
+                     nearest_px=(nr * valid.shape[1] + nc).astype(np.int32), intrinsics=scan.intrinsics,
+                     transforms=transforms, point_transform=point_transform[good],
+                     sample=np.flatnonzero((r % FREE_SPACE_SAMPLE_PX == 0) & (c % FREE_SPACE_SAMPLE_PX == 0)))
+    return ViewPoints(scan.name, pts[good], nrm[good], colours[good], weight[good], scan.pose[:3, 3].copy(),
+                      free)
+
+
+def _in_view(v: np.ndarray, view: ViewPoints, s: SurfaceSettings):
+    """Points ``v`` (N, 3) in ``view``'s camera, each by the transform of the view's point
+    nearest to it (:class:`FreeSpace`): (camera-to-world (N, 4, 4), camera points (N, 3),
+    inside the image (N,), pixel row and column (N,), 0 where outside)."""
+    fs = view.free_space
+    sub = fs.sample
+    _, near = cKDTree(view.points[sub]).query(v, distance_upper_bound=s.carve_neighbour, workers=-1)
+    which = np.where(near < len(sub), fs.point_transform[sub[np.minimum(near, len(sub) - 1)]], 0)
+    fwd = fs.transforms[which]
+    inv = np.linalg.inv(fs.transforms)[which]
+    c = np.einsum("nij,nj->ni", inv[:, :3, :3], v) + inv[:, :3, 3]
+    k = fs.intrinsics
+    h, w = fs.depth.shape
+    z = np.maximum(c[:, 2], 1e-6)
+    col = np.rint(k.fx * c[:, 0] / z + k.cx).astype(np.int64)
+    row = np.rint(k.fy * c[:, 1] / z + k.cy).astype(np.int64)
+    inside = (c[:, 2] > 0.1) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    return fwd, c, inside, np.where(inside, row, 0), np.where(inside, col, 0)
+
+
+def free_space_vertices(v: np.ndarray, views: list[ViewPoints], s: SurfaceSettings,
+                        hull: bool = False):
+    """(V,) bool: the points ``v`` (V, 3) some view saw as empty space: taken into that
+    view's camera (:func:`_in_view`), they project inside the image either
+    ``carve_silhouette_px`` pixels or more outside its silhouette, or ``carve_depth`` metres
+    or more in front of the surface it saw there. Points below ``carve_min_height`` are
+    never free. With ``hull``, also the visual-hull points: each point free by a view's
+    silhouette moved, at its depth, onto the ray through the nearest silhouette pixel,
+    with the normal pointing from there towards the point (``(H, 3)`` points and unit
+    normals, world frame)."""
+    free = np.zeros(len(v), bool)
+    high = np.flatnonzero(v[:, 1] >= s.floor_y + s.carve_min_height)
+    hp, hn = [np.zeros((0, 3))], [np.zeros((0, 3))]
+    for view in views:
+        fs = view.free_space
+        if fs is None or not len(view.points) or not len(high):
+            continue
+        fwd, c, inside, row, col = _in_view(v[high], view, s)
+        k = fs.intrinsics
+        d = fs.depth[row, col]
+        out = inside & (fs.silhouette_px[row, col] >= s.carve_silhouette_px)
+        free[high[inside & (((d > 0) & (c[:, 2] < d - s.carve_depth)) | out)]] = True
+        if hull and out.any():
+            r0, c0 = np.divmod(fs.nearest_px[row[out], col[out]].astype(np.int64), fs.depth.shape[1])
+            z = c[out, 2]
+            q = np.stack([(c0 - k.cx) / k.fx * z, (r0 - k.cy) / k.fy * z, z], axis=1)
+            n = c[out] - q
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+            m = fwd[out]
+            hp.append(np.einsum("nij,nj->ni", m[:, :3, :3], q) + m[:, :3, 3])
+            hn.append(np.einsum("nij,nj->ni", m[:, :3, :3], n))
+    if hull:
+        return free, np.concatenate(hp), np.concatenate(hn)
+    return free
 
 
 # --------------------------------------------------------------------------- topology
@@ -371,6 +513,48 @@ class _Stages:
             self.bar.close()
 
 
+def _poisson(points: np.ndarray, normals: np.ndarray, s: SurfaceSettings):
+    """Open3D Poisson of oriented points: (vertices (V, 3), faces (F, 3) int64, density
+    (V,), octree depth, cube scale); the octree from :func:`poisson_octree`."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    pc.normals = o3d.utility.Vector3dVector(normals)
+    depth, scale = poisson_octree(points, s)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
+            pc, depth=depth, width=0, scale=scale, linear_fit=s.poisson_linear_fit, n_threads=s.threads)
+    return (np.asarray(mesh.vertices), np.asarray(mesh.triangles).astype(np.int64), np.asarray(dens), depth,
+            scale)
+
+
+def _far_from(data: cKDTree, v: np.ndarray, distance: float) -> np.ndarray:
+    """(V,) bool: the points ``v`` farther than ``distance`` from every point of ``data``."""
+    d, _ = data.query(v, distance_upper_bound=distance, workers=-1)
+    return ~np.isfinite(d)
+
+
+def _hull_points(points: np.ndarray, normals: np.ndarray, data: cKDTree, views: list[ViewPoints],
+                 s: SurfaceSettings) -> tuple[np.ndarray, np.ndarray]:
+    """Oriented visual-hull points (H, 3) + normals (H, 3) where nobody saw the surface:
+    a coarse Poisson (``carve_cell``) of the data invents surface across gaps nobody saw
+    into (between the legs, under the arms); its vertices farther than ``trim_distance``
+    from the data that some view's silhouette says are empty are moved onto that
+    silhouette's cone (:func:`free_space_vertices`), and kept where no view sees them in
+    empty space. Poisson then closes each limb along the silhouette instead of webbing."""
+    coarse = replace(s, cell_size=s.carve_cell, poisson_depth=None)
+    hp, hn = np.zeros((0, 3)), np.zeros((0, 3))
+    for _ in range(s.carve_rounds):
+        v, _, _, _, _ = _poisson(np.concatenate([points, hp]), np.concatenate([normals, hn]), coarse)
+        far = v[_far_from(data, v, s.trim_distance)]
+        _, p, n = free_space_vertices(far, views, s, hull=True)
+        if not len(p):
+            break
+        ok = ~free_space_vertices(p, views, s)
+        hp, hn = np.concatenate([hp, p[ok]]), np.concatenate([hn, n[ok]])
+    return hp, hn
+
+
 def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSettings()) -> SurfaceResult:
     """Poisson mesh with vertex colours from registered views (module doc)."""
     import open3d as o3d
@@ -399,16 +583,15 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
             if n_sole:
                 merged = np.concatenate([merged, sole])
                 normals = np.concatenate([normals, np.tile([0.0, -1.0, 0.0], (n_sole, 1))])
-        pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(merged))
-        pc.normals = o3d.utility.Vector3dVector(normals)
         st.done("merge")
-        depth, scale = poisson_octree(merged, s)
-        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-            mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(
-                pc, depth=depth, width=0, scale=scale, linear_fit=s.poisson_linear_fit, n_threads=s.threads)
-        dens = np.asarray(dens)
-        v = np.asarray(mesh.vertices)
-        f = np.asarray(mesh.triangles).astype(np.int64)
+        carving = s.carve and any(view.free_space is not None for view in views)
+        data = cKDTree(merged)
+        n_hull = 0
+        if carving:
+            hp, hn = _hull_points(merged, normals, data, views, s)
+            n_hull = len(hp)
+            merged, normals = np.concatenate([merged, hp]), np.concatenate([normals, hn])
+        v, f, dens, depth, scale = _poisson(merged, normals, s)
         if len(f) == 0:
             raise SurfaceError(f"Poisson reconstruction (depth {depth}) of {len(merged)} points "
                                f"produced no surface")
@@ -417,16 +600,20 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
         # Density trimming: low density AND far from the data.
         trimmed = 0
         filled = 0
+        drop = np.zeros(len(v), bool)
         if s.trim_quantile > 0:
             cand = np.flatnonzero(dens < np.quantile(dens, s.trim_quantile))
             if len(cand):
-                d, _ = cKDTree(merged).query(v[cand], distance_upper_bound=s.trim_distance, workers=-1)
-                drop = np.zeros(len(v), bool)
-                drop[cand[~np.isfinite(d)]] = True
+                drop[cand[_far_from(data, v[cand], s.trim_distance)]] = True
                 trimmed = int(drop.sum())
-                if trimmed:
-                    keep_f = ~drop[f].any(axis=1)
-                    f = f[keep_f]
+        carved = 0
+        if carving:
+            free = _far_from(data, v, s.trim_distance) & ~drop
+            free[free] = free_space_vertices(v[free], views, s)
+            carved = int(free.sum())
+            drop |= free
+        if drop.any():
+            f = f[~drop[f].any(axis=1)]
         f, repaired = _make_manifold(f, len(v))
         v, f = _largest_component(v, f)
         v, f, filled = _fill_holes(v, f)
@@ -449,9 +636,10 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
     rgba = np.concatenate([np.clip(np.rint(colours), 0, 255).astype(np.uint8),
                            np.full((len(v), 1), 255, np.uint8)], axis=1)
     stats = {"poisson_depth": depth, "poisson_scale": round(scale, 4), "input_points": int(len(pts)),
-             "merged_points": int(len(merged) - n_sole), "sole_points": int(n_sole),
+             "merged_points": int(len(merged) - n_sole - n_hull), "sole_points": int(n_sole),
+             "hull_points": int(n_hull),
              "poisson_vertices": int(poisson_vertices), "trimmed_vertices": trimmed,
-             "nonmanifold_faces_removed": repaired, "hole_edges_filled": filled,
+             "carved_vertices": carved, "nonmanifold_faces_removed": repaired, "hole_edges_filled": filled,
              "vertices_below_floor": int(below.sum()), "vertices": int(len(v)), "faces": int(len(f)),
              **topo, **stats_c}
     return SurfaceResult(vertices=v, faces=f, colours=rgba, normals=vn, watertight=bool(topo["watertight"]),
@@ -606,6 +794,6 @@ def surface_distance(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.
             "alignment_m": float(np.linalg.norm(m[:3, 3])), "samples": int(len(d))}
 
 
-__all__ = ["SurfaceError", "SurfaceResult", "SurfaceSettings", "ViewPoints", "build_mesh",
-           "cotangent_laplacian", "edge_report", "harmonic_fill", "poisson_octree", "surface_distance",
-           "view_points"]
+__all__ = ["FreeSpace", "SurfaceError", "SurfaceResult", "SurfaceSettings", "ViewPoints", "build_mesh",
+           "cotangent_laplacian", "edge_report", "free_space_vertices", "harmonic_fill", "poisson_octree",
+           "surface_distance", "view_points"]

@@ -6,12 +6,16 @@ frame, a depth image of the wrong kind, a corrupted PNG, a subject outside the c
 range), each a clear error naming the stage and the pose or frame, with no output left.
 
 The reduced CI configuration (320x240 sensor, 12 frames per pose, 4 mm voxels, 7 mm
-Poisson cells) reaches 5.2 mm mean and 13.0 mm at the 95th percentile on the parametric
+Poisson cells) reaches 4.5 mm mean and 10.4 mm at the 95th percentile on the parametric
 human, whose arms, head and spine move a few degrees between key poses (MakeHuman body:
-5.1 / 13.2 mm); the bounds below are set for it (mean <= 6.5 mm, p95 <= 18 mm), looser
+4.1 / 10.6 mm; before free-space carving and the 2.5 px contour offset 5.2 / 13.0 and
+5.1 / 13.2); the bounds below are set for it (mean <= 5.5 mm, p95 <= 13.5 mm), looser
 than the issue's 3 / 10 mm, which the full configuration (640x480, 200 frames per pose,
-3.3 mm cells) is measured against by benchmarks/bench_capture.py: 3.15 mm mean, 9.5 mm
-p95 on the same subject.
+3.3 mm cells) is measured against by benchmarks/accuracy_full.py (the same measure as
+here): parametric human 2.26 mm mean, 6.99 mm p95, MakeHuman body 2.13 / 8.26 mm.
+
+Free-space carving (capture/surface.py) is checked on two legs that nearly touch, where
+Poisson alone spans the gap nobody sees into, and on a view of a wall.
 """
 
 from __future__ import annotations
@@ -36,10 +40,10 @@ from capture.subjects import (
     parametric_human,
     subject_from_name,
 )
-from capture.surface import edge_report, surface_distance
+from capture.surface import SurfaceSettings, edge_report, surface_distance
 
 FRAMES = 12
-CI_MEAN_MM, CI_P95_MM = 6.5, 18.0
+CI_MEAN_MM, CI_P95_MM = 5.5, 13.5
 
 
 @pytest.fixture(scope="module")
@@ -216,3 +220,82 @@ def test_makehuman_body(shared_data, tmp_path):
           f"{report.vertex_count} vertices, watertight {report.watertight}")
     assert report.watertight
     assert 1000 * d["mean"] <= CI_MEAN_MM and 1000 * d["p95"] <= CI_P95_MM
+
+
+# --------------------------------------------------------------------------- free-space carving
+
+
+def _kinect_like_views(vertices, faces, eye_distance=1.3, max_angle_deg=70.0):
+    """Four noise-free views (front, left, back, right) of a solid standing on y = 0,
+    without the readings beyond ``max_angle_deg`` from the viewing ray (as a Kinect loses
+    them), as surface ViewPoints."""
+    from capture.scan import Intrinsics, look_at, raycast_scan
+    from capture.surface import view_points
+
+    views = []
+    for name, yaw in zip(KEY_POSES, (0.0, math.pi / 2, math.pi, -math.pi / 2)):
+        eye = (eye_distance * math.sin(yaw), 0.6, eye_distance * math.cos(yaw))
+        scan = raycast_scan(vertices, faces, Intrinsics(580.0, 580.0, 319.5, 239.5), look_at(eye, (0, 0.6, 0)),
+                            (480, 640), name=name)
+        p = scan.points("camera")
+        cos = -np.einsum("ij,ij->i", scan.camera_normals(), p / np.linalg.norm(p, axis=1, keepdims=True))
+        keep = np.zeros(480 * 640, bool)
+        keep[scan.pixel_index[cos > math.cos(math.radians(max_angle_deg))]] = True
+        views.append(view_points(scan.with_mask(keep.reshape(480, 640)), settings=SurfaceSettings(progress=False)))
+    return views
+
+
+def test_free_space_carving_removes_the_web_between_the_legs():
+    """Two legs 4 cm apart under a hip block: nobody sees the inner sides of the legs, and
+    Poisson alone spans the gap with a web (measured: 12.7 mm mean, 49 mm p95); carved
+    by what the front and back views saw as empty, each leg is closed along its
+    silhouette instead (3.5 / 20 mm) and nothing is left in the gap."""
+    from capture.surface import build_mesh
+
+    legs = [trimesh.creation.cylinder(0.07, 0.75, sections=48,
+                                      transform=trimesh.transformations.translation_matrix([sx * 0.09, 0.4, 0]))
+            for sx in (-1, 1)]
+    hips = trimesh.creation.box((0.34, 0.3, 0.2), trimesh.transformations.translation_matrix([0, 0.9, 0]))
+    solid = trimesh.util.concatenate(legs + [hips])
+    v, f = np.asarray(solid.vertices), np.asarray(solid.faces)
+    views = _kinect_like_views(v, f)
+    out = {}
+    for carve in (False, True):
+        m = build_mesh(views, SurfaceSettings(cell_size=0.005, sole=False, carve=carve, progress=False))
+        d = surface_distance(m.vertices, m.faces, v, f, align=False, samples=40000)
+        gap = (np.abs(m.vertices[:, 0]) < 0.005) & (m.vertices[:, 1] > 0.1) & (m.vertices[:, 1] < 0.7)
+        out[carve] = (1000 * d["mean"], 1000 * d["p95"], int(gap.sum()), m)
+    print(f"\nlegs: web {out[False][:3]}, carved {out[True][:3]}")
+    assert out[False][2] > 0 and out[False][1] > 30            # the web is there without carving
+    assert out[True][2] == 0 and out[True][1] < 0.5 * out[False][1] and out[True][0] < 0.5 * out[False][0]
+    carved = out[True][3]
+    assert carved.watertight and carved.stats["hull_points"] > 0 and out[False][3].stats["hull_points"] == 0
+
+
+def test_free_space_is_what_a_view_saw_empty():
+    """A view of a wall 1 m away with a 0.4 m square of it as the subject: in front of the
+    square, and beside it beyond the silhouette margin, is empty; behind the square, near
+    its silhouette, outside the image and below the floor margin is not known empty."""
+    from capture.scan import Intrinsics, RangeScan
+    from capture.surface import free_space_vertices, view_points
+
+    k = Intrinsics(500.0, 500.0, 199.5, 199.5)
+    depth = np.ones((400, 400), np.float32)
+    mask = np.zeros((400, 400), bool)
+    mask[100:300, 100:300] = True                      # 0.4 m at 1 m, centred on the axis
+    pose = np.diag([1.0, -1.0, -1.0, 1.0])             # camera at the origin looking down -z; y up
+    pose[1, 3] = 1.0                                   # 1 m above the floor
+    view = view_points(RangeScan(depth=depth, intrinsics=k, pose=pose, mask=mask, name="wall"),
+                       settings=SurfaceSettings(progress=False))
+    s = SurfaceSettings(progress=False)
+    px = 1.0 / k.fx                                    # one pixel at 1 m
+    pts = np.array([[0.0, 1.0, -0.9],                  # 10 cm in front of the square
+                    [0.0, 1.0, -1.1],                  # behind it
+                    [0.2 + 3 * px, 1.0, -1.0],         # 3 px beside the silhouette: within the margin
+                    [0.2 + 20 * px, 1.0, -1.0],        # 20 px beside it
+                    [0.2 + 20 * px, 0.02, -1.0],       # the same, 2 cm above the floor
+                    [5.0, 1.0, -1.0]])                 # outside the image
+    assert free_space_vertices(pts, [view], s).tolist() == [True, False, False, True, False, False]
+    free, hull, normals = free_space_vertices(pts, [view], s, hull=True)
+    assert len(hull) == 1 and abs(hull[0, 0] - 0.2) < 2 * px and abs(hull[0, 2] + 1.0) < 1e-6
+    assert normals[0] @ np.array([1.0, 0, 0]) > 0.99   # pointing away from the subject

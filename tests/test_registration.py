@@ -20,6 +20,7 @@ from synthetic_subject import body_parts, build_subject, kinect_camera, placemen
 from capture.registration import (
     BodyParts,
     ContourSettings,
+    PiecewiseSettings,
     RegistrationError,
     RegistrationSettings,
     _collect,
@@ -148,6 +149,30 @@ def test_analytic_jacobian_matches_finite_differences():
     x = rng.normal(0, 0.05, 12 * len(parts))
     j = terms.jac(x).toarray()
     num = np.stack([(terms.fun(x + dx) - terms.fun(x - dx)) / 2e-6 for dx in np.eye(len(x)) * 1e-6], axis=1)
+    assert np.abs(j - num).max() < 1e-5 * max(1.0, np.abs(num).max())
+
+
+def test_prior_weight_per_part():
+    """The root part's prior may differ from the limbs' (``root_prior_weight``): its prior
+    residual scales with it, the limbs' do not, and the Jacobian stays exact."""
+    parts = body_parts()
+    n = len(parts)
+    assert PiecewiseSettings(prior_weight=2.0).part_priors(n).tolist() == [2.0] * n
+    w = PiecewiseSettings(prior_weight=1.0, root_prior_weight=3.0).part_priors(n)
+    assert w[0] == 3.0 and np.all(w[1:] == 1.0)
+    rng = np.random.default_rng(2)
+    g = np.tile(np.eye(4), (3, n, 1, 1))
+    piv = rng.normal(0, 0.3, (2 * n, 3))
+    x = rng.normal(0, 0.05, 12 * n)
+    uniform = _JointTerms(parts, g, piv, n, 20.0, 1.0, 0.3)
+    per_part = _JointTerms(parts, g, piv, n, 20.0, np.tile(w, 2), 0.3)
+    joints = 3 * 2 * (n - 1)                       # the joint residuals come first
+    prior_u = uniform.fun(x)[joints:].reshape(2 * n, 6)
+    prior_p = per_part.fun(x)[joints:].reshape(2 * n, 6)
+    root = np.arange(2 * n) % n == 0
+    assert np.allclose(prior_p[root], 3.0 * prior_u[root]) and np.allclose(prior_p[~root], prior_u[~root])
+    j = per_part.jac(x).toarray()
+    num = np.stack([(per_part.fun(x + dx) - per_part.fun(x - dx)) / 2e-6 for dx in np.eye(len(x)) * 1e-6], axis=1)
     assert np.abs(j - num).max() < 1e-5 * max(1.0, np.abs(num).max())
 
 
