@@ -122,6 +122,79 @@ def test_body_standing_with_bent_knees(mh_root, name):
     assert_within_bounds(joint_errors(avatar, truth), f"{body.name}, bent knees")
 
 
+def _arm_drop(joints: dict, side: str) -> float:
+    """Degrees below horizontal of the line from the shoulder to the wrist joint, seen
+    from the front (the frontal plane)."""
+    d = joints[f"{side}Hand"] - joints[f"{side}UpperArm"]
+    return float(np.degrees(np.arctan2(-d[1], abs(d[0]))))
+
+
+def _pose_arms(body, weights, drops: dict):
+    """The body with its arms swung up or down about the shoulder joints in the frontal
+    plane, skinned with MakeHuman's own weights (``weights`` (V, J), canonical columns)
+    like :func:`_bend_knees`: the upper arm, forearm and hand of each side in ``drops``
+    turn rigidly (the elbow's bend kept) until the shoulder-to-wrist line lies
+    ``drops[side]`` degrees below horizontal; the shoulders (clavicles) and the torso
+    stay. Returns the vertices and the moved true joints."""
+    names = [b for b, _ in CANONICAL_BONES]
+    v = body.vertices.astype(np.float64)
+    truth = dict(body.joints)
+    posed = v.copy()
+    for side, drop in drops.items():
+        t = np.radians((_arm_drop(body.joints, side) - drop) * (1.0 if side == "left" else -1.0))
+        R = np.array([[np.cos(t), -np.sin(t), 0], [np.sin(t), np.cos(t), 0], [0, 0, 1]])
+        sh = body.joints[f"{side}UpperArm"]
+        for j in ("LowerArm", "Hand"):
+            truth[f"{side}{j}"] = sh + R @ (body.joints[f"{side}{j}"] - sh)
+        w = sum(weights[:, names.index(f"{side}{j}")] for j in ("UpperArm", "LowerArm", "Hand"))
+        posed += w[:, None] * ((sh + (v - sh) @ R.T) - v)
+    return posed, truth
+
+
+#: Arm poses (degrees below horizontal, shoulder to wrist): MakeHuman's own arms hang
+#: at 46-48 degrees (test_makehumans_arms_hang_in_an_a_pose).
+ARM_POSES = {
+    "T": {"left": 0.0, "right": 0.0},
+    "close": {"left": 78.0, "right": 78.0},         # 12 degrees from vertical
+    "T_and_A": {"left": 0.0},                      # the right arm stays in the A-pose
+}
+
+
+def test_makehumans_arms_hang_in_an_a_pose(mh_root):
+    for name in (None, "average_female"):
+        body = mt.truth_body(name, root=mh_root)
+        for side in ("left", "right"):
+            assert 40.0 < _arm_drop(body.joints, side) < 50.0, (body.name, side)
+
+
+def _clearance(body, weights, v, side: str) -> float:
+    """Smallest distance (metres) from the forearm and hand of ``side`` to the torso
+    and thighs (vertices whose weights are mostly theirs)."""
+    from scipy.spatial import cKDTree
+
+    names = [b for b, _ in CANONICAL_BONES]
+    cols = lambda js: sum(weights[:, names.index(j)] for j in js)             # noqa: E731
+    arm = cols([f"{side}LowerArm", f"{side}Hand"]) > 0.5
+    rest = cols(["hips", "spine", "chest", "leftUpperLeg", "rightUpperLeg"]) > 0.5
+    return float(cKDTree(v[rest]).query(v[arm])[0].min())
+
+
+@pytest.mark.parametrize("pose", list(ARM_POSES))
+@pytest.mark.parametrize("name", [None, "average_female"])
+def test_body_with_arms_in_other_poses(mh_root, name, pose):
+    # T-pose, the arms held close to the body (the hands beside the hips, 5 cm clear of
+    # them) and one arm in T, one in A: the issue's joint bound, full confidence.
+    body = mt.truth_body(name, root=mh_root)
+    weights = mt.canonical_weights(root=mh_root)[body.source_index]
+    v, truth = _pose_arms(body, weights, ARM_POSES[pose])
+    for side in ARM_POSES[pose]:
+        assert np.linalg.norm(truth[f"{side}Hand"] - body.joints[f"{side}Hand"]) > 0.15
+        assert _clearance(body, weights, v, side) > 0.04, side
+    avatar, report = rig_mesh(v, body.faces)
+    assert report.confidence >= 0.75, report.checks
+    assert_within_bounds(joint_errors(avatar, truth), f"{body.name}, arms {pose}")
+
+
 def _cut_holes(vertices, faces, count, radius, seed):
     rng = np.random.default_rng(seed)
     centres = vertices[rng.choice(len(vertices), count, replace=False)]

@@ -205,3 +205,77 @@ def test_mesh_files_report_and_progress(tmp_path):
     assert np.abs(again.skeleton.rest_positions - av.skeleton.rest_positions).max() < 1e-3
     with pytest.raises(FileNotFoundError):
         rig_mesh(tmp_path / "missing.obj")
+
+
+# --------------------------------------------------------------------------- the fit's small parts
+
+
+def test_chin_is_the_deepest_recession_not_the_lips():
+    from capture.rigging.skeleton_fit import _chin_step
+
+    h, H = 0.0075, 1.6
+    # Front edges going up the head: neck 6 cm, the chin receding over three sections
+    # (to 11 cm), a one-section gap between the lips deeper than any single chin step,
+    # then the nose.
+    front = np.array([6.0, 6.0, 6.0, 7.5, 9.0, 11.0, 11.0, 11.5, 8.0, 12.5, 12.5, 13.0, 13.0, 12.0]) / 100
+    k = _chin_step(front, H, h)
+    assert 2 <= k <= 4                              # within the chin's stretch
+    assert _chin_step(np.array([6.0, 6.0, 6.0, 11.0, 11.0, 11.0, 12.0, 12.0]) / 100, H, h) == 2
+
+
+def test_wrist_narrowing_is_interpolated():
+    from capture.rigging.skeleton_fit import _narrowing_point
+
+    t = (np.arange(10) + 0.5) * 0.01
+    seg = np.array([40.0, 36, 30, 24, 20, 18, 18, 19])   # from the palm's band (2) on
+    # 30 % of the way from the palm (40) down to the narrowest (18): 24.6, between the
+    # sections 30 (band 4) and 24 (band 5).
+    p = _narrowing_point(t, seg, 2, 0.3)
+    assert p == pytest.approx(t[4] + (30 - 24.6) / 6 * 0.01)
+    # A flat bottom that would move "the first band within 10 % of the narrowest" by a
+    # band does not move it.
+    assert _narrowing_point(t, np.array([40.0, 36, 30, 24, 20.5, 19, 19, 18]), 2, 0.3) == pytest.approx(p)
+
+
+def test_symmetry_compares_arm_bones_not_arm_poses():
+    from capture.rigging.skeleton_fit import _asymmetry
+
+    P = {n: p.copy() for n, p in zip(canonical_skeleton(H).names, canonical_skeleton(H).rest_positions)}
+    assert _asymmetry(P, 0.0) < 1e-9
+    sh = P["leftUpperArm"]
+    for j in ("LowerArm", "Hand"):
+        P[f"left{j}"] = _rot_z(P[f"left{j}"], sh, 45.0)       # one arm raised
+    assert _asymmetry(P, 0.0) < 1e-9
+    P["leftHand"] = P["leftHand"] + 0.1 * (P["leftHand"] - P["leftLowerArm"])     # a longer forearm
+    assert _asymmetry(P, 0.0) > 0.01
+    P = {n: p.copy() for n, p in zip(canonical_skeleton(H).names, canonical_skeleton(H).rest_positions)}
+    P["leftUpperArm"] = P["leftUpperArm"] + [0, -0.2, 0]        # one shoulder at the elbow
+    assert _asymmetry(P, 0.0) > 0.15
+
+
+def test_upper_arm_length_score():
+    from capture.rigging.skeleton_fit import FitSettings, _upper_arm_score
+
+    good = FitSettings().upper_arm_range
+    assert _upper_arm_score(0.14, good) == 1.0 and _upper_arm_score(0.17, good) == 1.0
+    assert _upper_arm_score(0.05, good) == 0.0 and _upper_arm_score(0.3, good) == 0.0
+
+
+def test_armpit_of_a_raised_arm():
+    from capture.rigging.skeleton_fit import FitSettings, _armpit
+
+    # A frontal silhouette (1 cm pixels): a torso 30 cm wide up to y = 1.40 m and a
+    # horizontal arm 8 cm thick (y 1.36-1.44) out to x = 0.8 m; the armpit at x = 0.15.
+    h = 0.01
+    origin = np.array([-1.0, 0.0, 0.0])
+    x = origin[0] + (np.arange(200) + 0.5) * h
+    y = (np.arange(160) + 0.5) * h
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    sil = ((np.abs(X) < 0.15) & (Y < 1.40)) | ((np.abs(X) < 0.8) & (np.abs(Y - 1.40) < 0.04))
+    # The arm's axis: t is the distance from the fingertip (x = 0.8) towards the torso.
+    a0, a1 = np.array([0.8, 1.40, 0.0]), np.array([-1.0, 0.0, 0.0])
+    t, free = _armpit(sil, origin, h, a0, a1, 0.3, 0.75, FitSettings())
+    assert free == pytest.approx(0.04, abs=0.01)
+    assert 0.8 - t == pytest.approx(0.15, abs=0.015)
+    # An arm hanging steeper than armpit_max_drop has no armpit cue.
+    assert _armpit(sil, origin, h, a0, np.array([-0.5, 0.87, 0.0]), 0.3, 0.75, FitSettings()) is None

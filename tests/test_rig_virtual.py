@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from avatars.measurements import area_and_volume
-from capture.rigging import RigSettings, WeightSettings, rig_mesh
+from capture.rigging import RigError, RigSettings, WeightSettings, rig_mesh
 from capture.rigging import makehuman_truth as mt
 from capture.subjects import HumanShape, MeshingSettings, parametric_human
 from motions import forward_kinematics
@@ -67,6 +67,37 @@ def test_parametric_humans_rig_within_the_joint_bound(name):
     assert e.mean() <= MEAN_BOUND and e.max() <= MAX_BOUND, (
         f"{name}: mean {e.mean() * 100:.2f} cm, max {e.max() * 100:.2f} cm ({worst}); "
         + ", ".join(f"{j} {v * 100:.1f}" for j, v in err.items()))
+
+
+#: The shapes rigged in a T-pose too (``arm_angle=0``). Not the heavy one: its
+#: shoulders, at the armpits' width, land 2.3 cm out and its mean at 1.55 cm.
+T_POSE_SHAPES = ["default", "short", "tall", "broad_shoulders", "narrow_shoulders", "slim"]
+
+
+@pytest.mark.parametrize("name", T_POSE_SHAPES)
+def test_parametric_humans_in_a_t_pose(name):
+    subject, avatar, report = _rig(HumanShape(**{**SHAPES[name], "arm_angle": 0.0}))
+    assert report.confidence >= 0.75, report.checks
+    hand = subject.skeleton.rest_positions[subject.skeleton.index["leftHand"]]
+    shoulder = subject.skeleton.rest_positions[subject.skeleton.index["leftUpperArm"]]
+    assert abs(hand[1] - shoulder[1]) < 0.01                    # arms horizontal
+    err = _errors(avatar, subject, JOINTS)
+    e = np.array(list(err.values()))
+    worst = max(err, key=err.get)
+    assert e.mean() <= MEAN_BOUND and e.max() <= MAX_BOUND, (
+        f"{name} T-pose: mean {e.mean() * 100:.2f} cm, max {e.max() * 100:.2f} cm ({worst})")
+
+
+def test_arms_lying_against_the_torso_are_refused():
+    # At 80 degrees below horizontal the parametric human's upper arms lie against its
+    # flanks (one piece with them in the frontal silhouette from just above the elbows
+    # up): nothing tells the shoulders from the torso, and the fit would put them at the
+    # elbows. It refuses, saying why, with a low confidence.
+    subject = parametric_human(HumanShape(arm_angle=math.radians(80.0)), MESH)
+    with pytest.raises(RigError, match="arms held away from the body") as err:
+        rig_mesh(subject.vertices, subject.faces)
+    assert err.value.confidence < 0.5
+    assert min(err.value.checks["left_upper_arm"], err.value.checks["right_upper_arm"]) < 0.5
 
 
 def test_head_joint_convention():

@@ -27,17 +27,22 @@ of the limb it belongs to:
    on that axis at the centre of the deltoid cap, where the outer contour of the
    frontal silhouette curves in over the shoulder: that works for an arm hanging
    against the chest (it merges with the torso far below the shoulder) and a heavy
-   deltoid or latissimus alike; a T-pose, whose contour runs on into the trapezius,
-   falls back to the junction. The elbow is the bend of the medial curve (continuous
-   two-segment fit) weighed with the anatomical ratio, or the ratio alone for a
-   straight arm, its depth behind the middle of the arm's section.
+   deltoid or latissimus alike. A raised arm (a T-pose) whose contour runs on into the
+   trapezius has its shoulder above the armpit, where a vertical ray down from the
+   axis first runs on into the torso; failing both, the joint lies just past the
+   junction. The elbow is the bend of the medial curve (continuous two-segment fit)
+   weighed with the anatomical ratio, or the ratio alone for a straight arm, its depth
+   behind the middle of the arm's section. An upper arm much shorter or longer than a
+   person's (a shoulder placed down an arm that lies against the torso) fails a check;
+   the arms' symmetry is judged by their bones' lengths, so each arm may have its own
+   pose.
 3. **Neck and head.** Horizontal cross-sections of the head-neck column give the chin
-   (where the face's front edge recedes most), the narrowest neck and the shoulder
-   line; the neck joint is averaged from those, a fixed depth behind the throat; the
-   head joint (skull base) sits a fixed share of the head's height above the chin, but
-   not much above the nape (where the back of the sections steps back from the neck
-   to the occiput: a toy's or a cartoon's big head sits on its neck there too), and
-   never behind the neck joint.
+   (where the face's front edge recedes most over 1.5 % of the height, the lips' gap
+   closed), the narrowest neck and the shoulder line; the neck joint is averaged from
+   those, a fixed depth behind the throat; the head joint (skull base) sits a fixed
+   share of the head's height above the chin, but not much above the nape (where the
+   back of the sections steps back from the neck to the occiput: a toy's or a
+   cartoon's big head sits on its neck there too), and never behind the neck joint.
 4. **Spine** joints divide the torso's centre line between hips and neck.
 
 Each step scores how much it trusts what it found; the fit's confidence is the
@@ -101,6 +106,10 @@ class FitSettings:
         not narrow to the wrist (no thumb standing out: a mitten, a fist).
     wrist_narrowing: the palm-to-wrist narrowing (wrist section over palm section)
         below which the narrowing marks the wrist.
+    wrist_level, wrist_beyond: the wrist lies ``wrist_beyond`` past the point where
+        the sections have narrowed ``wrist_level`` of the way from the palm's to the
+        narrowest (interpolated between bands: a level near the bottom of the
+        narrowing, where the profile flattens, would jump by bands).
     elbow_ratio: elbow position from the shoulder towards the wrist along the arm.
     straight_elbow_ratio: the same for a straight arm, where the proportion is the
         only cue: the canonical humanoid's upper arm over upper arm plus forearm
@@ -119,9 +128,19 @@ class FitSettings:
         deltoid cap round the humeral head).
     shoulder_cap_max: a cap wider than this many half-widths of the free upper arm is
         not the deltoid's (past a raised arm the contour runs up the neck and head).
-    shoulder_beyond_junction: without such a cap (a T-pose, the contour running on
-        into the trapezius), the shoulder joint lies on the upper arm's axis this far
-        past the point where the arm's cross-sections meet the torso.
+    shoulder_beyond_junction: without such a cap or an armpit, the shoulder joint
+        lies on the upper arm's axis this far past the point where the arm's
+        cross-sections meet the torso.
+    shoulder_min_lateral: a cap whose joint would lie nearer the midline than this is
+        not a shoulder's (MakeHuman's and the parametric human's lie 0.10 H out).
+    upper_arm_range: the plausible upper arm, shoulder to elbow joint (MakeHuman's five
+        bodies 0.137-0.150 H, the parametric human 0.16 H); a fitted one well outside
+        it fails the fit's check (see :func:`_upper_arm_score`).
+    armpit_growth, armpit_max_drop: without a cap (a T-pose, the contour running on
+        into the trapezius), an arm raised to at most ``armpit_max_drop`` degrees below
+        horizontal has its shoulder joint above the armpit: where a vertical ray down
+        from the axis first stays inside the silhouette for ``armpit_growth`` times the
+        free arm's vertical thickness.
     shoulder_front_depth, shoulder_front_blend: the shoulder joint's depth is the mean,
         weighted ``shoulder_front_blend``, of "``shoulder_front_depth`` behind the front
         of the shoulder" and the upper arm's section centroids.
@@ -147,6 +166,8 @@ class FitSettings:
     hip_depth_fraction: float = 0.44
     hand_length: float = 0.108
     wrist_narrowing: float = 0.8
+    wrist_level: float = 0.3
+    wrist_beyond: float = 0.010
     elbow_ratio: float = 0.48
     straight_elbow_ratio: float = 0.543
     elbow_blend: float = 0.3
@@ -158,6 +179,10 @@ class FitSettings:
     shoulder_cap_depth: float = 0.6
     shoulder_cap_max: float = 2.5
     shoulder_beyond_junction: float = 0.008
+    shoulder_min_lateral: float = 0.05
+    armpit_growth: float = 2.0
+    armpit_max_drop: float = 40.0
+    upper_arm_range: tuple[float, float] = (0.11, 0.21)
     shoulder_front_depth: float = 0.034
     shoulder_front_blend: float = 0.5
     head_fraction: float = 0.352
@@ -352,6 +377,17 @@ def _find_legs(grid: VoxelGrid, floor: float, H: float, checks: dict) -> _Legs:
     return _Legs(crotch, (left, right), x_mid)
 
 
+def _largest_component(mask: np.ndarray) -> np.ndarray:
+    """The largest 4-connected component of a 2-D mask (the pelvis' section, not a hand
+    hanging beside it); the mask itself when empty."""
+    lab, n = ndimage.label(mask)
+    if n <= 1:
+        return mask
+    sizes = np.bincount(lab.ravel())
+    sizes[0] = 0
+    return lab == int(np.argmax(sizes))
+
+
 def _leg_profile(mask: np.ndarray, xs, zs):
     cnt = mask.sum(axis=(0, 2)).astype(np.float64)
     cx = np.einsum("ijk,i->j", mask, xs) / np.maximum(cnt, 1)
@@ -377,7 +413,7 @@ def _fit_leg(grid, mask, floor, H, crotch, s: FitSettings, side: str, out: dict,
     sel = (y > crotch - 0.05 * H) & (y < crotch - 0.005)
     hip_x = float(np.average(c[sel, 0], weights=cnt[have][sel]))
     jh = int(np.clip(np.searchsorted(ys, yh), 0, len(ys) - 1))
-    prof = grid.solid[:, jh, :] & (np.abs(xs - hip_x) < 0.12 * H)[:, None]
+    prof = _largest_component(grid.solid[:, jh, :] & (np.abs(xs - hip_x) < 0.12 * H)[:, None])
     kk = np.flatnonzero(prof.any(axis=0))
     z0, z1 = zs[kk[0]] - grid.size / 2, zs[kk[-1]] + grid.size / 2
     hip_xz = np.array([hip_x, z0 + s.hip_depth_fraction * (z1 - z0)])
@@ -501,7 +537,12 @@ def _shoulder_cap(sil, origin, h, a0, a1, t_lo, t_hi, side, s: FitSettings):
     run = np.maximum.accumulate(o)
     low = o < s.shoulder_cap_drop * run
     drop = np.flatnonzero(low[:-2] & low[1:-1] & low[2:])
-    if len(drop) == 0 or drop[0] == 0:
+    # The cap curves in for good: within 1.5 cap radii the contour falls to half the
+    # cap's height (a narrowing above the elbow, where the contour widens again, is no
+    # cap).
+    span = 1.5 * run / (0.5 * h * L1)
+    drop = [j for j in drop if j > 0 and o[j:j + max(3, int(span[j])) + 1].min() < 0.5 * run[j]]
+    if not drop:
         return None
     j = int(drop[0])
     cap = float(run[j])
@@ -516,6 +557,45 @@ def _shoulder_cap(sil, origin, h, a0, a1, t_lo, t_hi, side, s: FitSettings):
     return t_drop - s.shoulder_cap_depth * cap / L1, cap
 
 
+def _armpit(sil: np.ndarray, origin: np.ndarray, h: float, a0: np.ndarray, a1: np.ndarray,
+            t_lo: float, t_hi: float, s: FitSettings):
+    """The shoulder joint's parameter on the upper arm's axis line ``a0 + a1 t`` of a
+    raised arm from the armpit (None for an arm hanging steeper than
+    ``s.armpit_max_drop`` degrees below horizontal, or where no armpit is found).
+
+    From each point of the axis a vertical ray goes down through the frontal
+    silhouette ``sil``: along the free upper arm it leaves the arm after the arm's
+    vertical thickness; over the armpit it runs on into the torso below. The shoulder
+    joint lies above the armpit, where the ray first stays inside for
+    ``s.armpit_growth`` times the free arm's thickness: along the arm within 1 cm of
+    MakeHuman's shoulder joints on four of its five bodies, 2.5 cm on the fifth, from a
+    T-pose to 30 degrees below horizontal, where the contour above the arm often shows
+    no deltoid cap (it runs on into the trapezius).
+    Returns (parameter, the free arm's vertical thickness in metres)."""
+    L1 = float(np.linalg.norm(a1[:2]))
+    if L1 < 1e-9:
+        return None
+    u = a1[:2] / L1                                 # towards the torso
+    if np.degrees(np.arcsin(np.clip(u[1], -1.0, 1.0))) > s.armpit_max_drop:
+        return None
+    ts = np.arange(t_lo, t_hi, 0.5 * h)
+    if len(ts) < 8:
+        return None
+    reach = 0.25                                    # metres: deeper than any arm
+    d = _outer_profile(sil, origin, h, a0[:2] + t_lo * a1[:2], u, np.array([0.0, -1.0]),
+                       (ts - t_lo) * L1, reach)
+    d = ndimage.uniform_filter1d(d, 3)
+    free = float(np.median(d[:max(len(ts) // 6, 3)]))
+    if not 0 < free < 0.5 * reach:
+        return None
+    up = np.flatnonzero(d >= s.armpit_growth * free)
+    if len(up) == 0 or up[0] == 0:
+        return None
+    j = int(up[0])
+    f = float(np.clip((s.armpit_growth * free - d[j - 1]) / max(d[j] - d[j - 1], 1e-9), 0.0, 1.0))
+    return ts[j - 1] + f * (ts[j] - ts[j - 1]), free
+
+
 def _front_of(solid: np.ndarray, origin: np.ndarray, h: float, xy) -> float | None:
     """The largest z of the volume in the column through (x, y), or None if empty."""
     i, j = (int(np.floor((xy[k] - origin[k]) / h)) for k in range(2))
@@ -525,8 +605,29 @@ def _front_of(solid: np.ndarray, origin: np.ndarray, h: float, xy) -> float | No
     return None if len(kk) == 0 else float(origin[2] + (kk[-1] + 1.0) * h)
 
 
+def _upper_arm_score(length: float, good: tuple[float, float]) -> float:
+    """Score of the upper arm's length (shoulder to elbow, a fraction of the height):
+    1 within ``good``, 0 at 0.04 H shorter or 0.05 H longer. A shoulder placed down
+    the arm (an arm lying against the torso, merging with it far below the shoulder,
+    with no cue above) makes it much shorter than a person's (0.13-0.17 H)."""
+    return min(_score(length, good[0], good[0] - 0.04), _score(length, good[1], good[1] + 0.05))
+
+
+def _narrowing_point(t: np.ndarray, seg: np.ndarray, palm: int, level: float) -> float:
+    """The parameter (metres of geodesic distance, ``t`` per band) where the section
+    sizes ``seg`` (bands ``palm`` onwards) first fall to ``level`` of the way from the
+    palm's size ``seg[0]`` down to their minimum, linearly interpolated between the two
+    bands around it."""
+    thresh = seg.min() + level * (seg[0] - seg.min())
+    b = int(np.argmax(seg <= thresh))
+    if b == 0:
+        return float(t[palm])
+    f = (seg[b - 1] - thresh) / max(seg[b - 1] - seg[b], 1e-9)
+    return float(t[palm + b - 1] + f * (t[palm + b] - t[palm + b - 1]))
+
+
 def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: dict, marks: dict,
-             checks: dict, h: float, sil: np.ndarray, solid: np.ndarray, origin: np.ndarray):
+             checks: dict, h: float, sil: np.ndarray, solid: np.ndarray, origin: np.ndarray, x_mid: float):
     bw = h
     cnt, cen, zr = _arm_bands(g, tip, bw, 0.75 * H)
     t = (np.arange(len(cnt)) + 0.5) * bw           # geodesic distance of each band
@@ -546,9 +647,8 @@ def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: 
     cmin = seg.min()
     smooth = ndimage.uniform_filter1d(cen, 3, axis=0)
     if cmin <= s.wrist_narrowing * cnt[palm]:
-        thresh = cmin + 0.1 * (cnt[palm] - cmin)
-        wrist_b = palm + int(np.argmax(seg <= thresh))
-        wrist_t = t[wrist_b] + 0.003 * H
+        wrist_t = _narrowing_point(t, seg, palm, s.wrist_level) + s.wrist_beyond * H
+        wrist_b = band(wrist_t)
     else:
         # The hand's length in a straight line from the fingertip (geodesic distances
         # on the voxel graph run a few per cent long).
@@ -572,24 +672,31 @@ def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: 
         if all(cnt[b + q] > 2.0 * cnt[b + q - lag] for q in range(3)):
             junction_b = b
             break
-    checks[f"{side}_arm_junction"] = 1.0 if junction_b is not None else 0.0
+    found_junction = junction_b is not None
+    checks[f"{side}_arm_junction"] = 1.0 if found_junction else 0.0
     if junction_b is None:
         junction_b = band(0.40 * H)
     t_j = t[junction_b]
     wrist = _interp_rows(t[valid], wrist_t, smooth[valid])
 
     def shoulder_t(ua):
-        """The shoulder's parameter along the geodesic curve, and the upper arm's line
-        (through the band centroids ``ua``): the outer contour's cap where it is found
-        beyond the junction, else just past the junction."""
+        """The shoulder's parameter along the geodesic curve, the upper arm's line
+        (through the band centroids ``ua``), the cap's radius and which cue placed it:
+        the outer contour's cap where it is found beyond the junction, else the armpit
+        of a raised arm, else just past the junction."""
         a0, a1 = _line_fit(t[ua], cen[ua])
         if s.arm_outer_fraction is not None:
             a0, a1 = _outer_axis(sil, origin, h, t[ua], a0, a1, side, s.arm_outer_fraction)
         t_junc = t_j + s.shoulder_beyond_junction * H
         cap = _shoulder_cap(sil, origin, h, a0, a1, t[ua[0]], t_j + 0.25 * H, side, s)
-        if cap is None or cap[0] < t_junc - 0.03 * H:
-            return t_junc, a0, a1, None
-        return cap[0], a0, a1, cap[1]
+        # (A cap on the far side of the neck is the head's, seen past the shoulder.)
+        if cap is not None and cap[0] >= t_junc - 0.03 * H and \
+                abs(a0[0] + a1[0] * cap[0] - x_mid) >= s.shoulder_min_lateral * H:
+            return cap[0], a0, a1, cap[1], "cap"
+        pit = _armpit(sil, origin, h, a0, a1, t[ua[0]], t_j + 0.25 * H, s)
+        if pit is not None:
+            return pit[0], a0, a1, None, "armpit"
+        return t_junc, a0, a1, None, "junction"
 
     # A first upper-arm line from the sections below the junction, for the shoulder.
     lo_b = wrist_b + int(0.65 * (junction_b - wrist_b))
@@ -597,7 +704,11 @@ def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: 
     ua0 = ua0[valid[ua0]]
     if len(ua0) < 3:
         ua0 = np.arange(max(junction_b - 4, 0), junction_b + 1)
-    sh_t = shoulder_t(ua0)[0]
+    sh_t, *_, cue = shoulder_t(ua0)
+    if not found_junction and cue == "armpit":
+        # A raised arm whose sections widen too gradually into the shoulder (a heavy
+        # deltoid and trapezius): the armpit stands in for the junction.
+        junction_b, t_j = band(sh_t), t[band(sh_t)]
     # Elbow: the bend of the medial curve between wrist and junction.
     lo, hi = wrist_b + 2, min(junction_b, band(sh_t)) - 2
     idx = np.arange(lo, hi + 1)
@@ -635,7 +746,9 @@ def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: 
         ua = ua[cnt[ua] <= s.arm_section_growth * base_cnt]
     if len(ua) < 3:
         ua = np.arange(max(eb - 1, 0), junction_b + 1)
-    sh_t, a0, a1, cap = shoulder_t(ua)
+    sh_t, a0, a1, cap, cue = shoulder_t(ua)
+    if not found_junction and cue == "armpit":
+        checks[f"{side}_arm_junction"] = 0.9
     shoulder = a0 + a1 * sh_t
     # Depth: the front of the shoulder lies a nearly constant depth in front of the
     # joint (the anterior deltoid over the humeral head); behind it a muscular back
@@ -650,6 +763,8 @@ def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: 
         shoulder[2] = z_sections
     arm_len = sh_t
     checks[f"{side}_arm_length"] = min(_score(arm_len / H, 0.30, 0.18), _score(arm_len / H, 0.47, 0.6))
+    marks[f"{side}_upper_arm"] = float(np.linalg.norm(shoulder - elbow) / H)
+    checks[f"{side}_upper_arm"] = _upper_arm_score(marks[f"{side}_upper_arm"], s.upper_arm_range)
     out[f"{side}Hand"] = wrist
     out[f"{side}LowerArm"] = elbow
     out[f"{side}UpperArm"] = shoulder
@@ -657,6 +772,7 @@ def _fit_arm(g: VoxelGraph, tip: int, H: float, s: FitSettings, side: str, out: 
     marks[f"{side}_arm_junction"] = cen[junction_b]
     marks[f"{side}_elbow_bend_deg"] = float(angle)
     marks[f"{side}_shoulder_cap"] = float(cap) if cap is not None else 0.0
+    marks[f"{side}_shoulder_cue"] = cue
     marks[f"{side}_bands"] = [int(wrist_b), int(eb), int(junction_b), int(palm)]
 
 
@@ -733,6 +849,19 @@ def _nape(y: np.ndarray, zmin: np.ndarray, ok: np.ndarray, neck_y: float, chin: 
     return float(y[reached[0]] - h / 2)
 
 
+def _chin_step(front: np.ndarray, H: float, h: float) -> int:
+    """The chin in the front edges ``front`` (metres, one per horizontal section ``h``
+    apart, going up): the step between sections k and k + 1 where the edge recedes
+    most, going down, within the stretch of 0.015 H over which it recedes most (a chin
+    that recedes over several sections outweighs a nose's single step). The edge is
+    closed over 0.02 H first: a voxel column on the midline can find the gap between
+    the lips, whose step back would outweigh the chin's."""
+    front = ndimage.grey_closing(front, size=max(3, int(round(0.02 * H / h))), mode="nearest")
+    w = int(np.clip(round(0.015 * H / h), 1, len(front) - 1))
+    i = int(np.argmax(front[w:] - front[:-w]))
+    return i + int(np.argmax(np.diff(front[i:i + w + 1])))
+
+
 def _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s: FitSettings, out, marks, checks):
     xs, ys, zs = _axes(grid)
     h = grid.size
@@ -742,11 +871,10 @@ def _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s: FitSettings
     y = ys[sec[:, 0].astype(int)]
     area, width, zmin, zmax, cz = sec[:, 1], sec[:, 2], sec[:, 3], sec[:, 4], sec[:, 6]
     ok = area > 0
-    # Chin: where the front edge of the head's section recedes most, going down.
     head_sel = np.flatnonzero(ok & (y > max(shoulder_y, top - 0.25 * H)) & (y < top - 0.07 * H))
     if len(head_sel) < 4:
         raise RigError("no head found above the shoulders", 0.0, checks)
-    k = int(np.argmax(np.diff(zmax[head_sel])))
+    k = _chin_step(zmax[head_sel], H, h)
     chin = 0.5 * (y[head_sel[k]] + y[head_sel[k + 1]])
     head_h = top - chin
     checks["head_size"] = min(_score(head_h / H, 0.11, 0.06), _score(head_h / H, 0.2, 0.3))
@@ -797,6 +925,30 @@ def _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s: FitSettings
 
 
 # --------------------------------------------------------------------------- the fit
+
+
+#: Joints whose position depends on the arm's pose: mirrored, they are compared by the
+#: length of their bone from the parent, not by position.
+_ARM_POSE_JOINTS = ("LowerArm", "Hand")
+
+
+def _asymmetry(out: dict, x_mid: float) -> float:
+    """The largest difference (metres) between mirrored joints: positions mirrored
+    about the plane x = ``x_mid`` for the legs, the shoulders and the upper arms'
+    roots; bone lengths for the elbows and wrists (each arm may be in its own pose)."""
+    asym = []
+    for n_ in NAMES:
+        if not n_.startswith("left"):
+            continue
+        p, q = out[n_], out["right" + n_[4:]]
+        if n_[4:] in _ARM_POSE_JOINTS:
+            parent = NAMES[PARENTS[INDEX[n_]]][4:]
+            lp = np.linalg.norm(p - out["left" + parent])
+            lq = np.linalg.norm(q - out["right" + parent])
+            asym.append(abs(lp - lq))
+        else:
+            asym.append(np.linalg.norm([p[0] - x_mid + (q[0] - x_mid), p[1] - q[1], p[2] - q[2]]))
+    return float(max(asym))
 
 
 def fit_skeleton(grid: VoxelGrid, settings: FitSettings = FitSettings()) -> SkeletonFit:
@@ -851,7 +1003,7 @@ def fit_skeleton(grid: VoxelGrid, settings: FitSettings = FitSettings()) -> Skel
         if len(cand) == 0:
             raise RigError(f"no {side} arm: nothing lateral of the torso on the {side}", 0.0, checks)
         tip = int(cand[np.argmax(d0[cand])])
-        _fit_arm(g, tip, H, s, side, out, marks, checks, h, sil, solid, grid.origin)
+        _fit_arm(g, tip, H, s, side, out, marks, checks, h, sil, solid, grid.origin, x_mid)
     shoulder_y = 0.5 * (out["leftUpperArm"][1] + out["rightUpperArm"][1])
     _fit_head_neck(grid, upper, top, H, x_mid, z_mid, shoulder_y, s, out, marks, checks)
 
@@ -873,12 +1025,7 @@ def fit_skeleton(grid: VoxelGrid, settings: FitSettings = FitSettings()) -> Skel
         out[f"{side}Shoulder"] = base + 0.2 * (sh - base)
 
     # Plausibility of the whole: symmetry of mirrored joints, order along the body.
-    asym = []
-    for n_ in NAMES:
-        if n_.startswith("left"):
-            p, q = out[n_], out["right" + n_[4:]]
-            asym.append(np.linalg.norm([p[0] - x_mid + (q[0] - x_mid), p[1] - q[1], p[2] - q[2]]))
-    checks["symmetry"] = _score(max(asym) / H, 0.05, 0.15)
+    checks["symmetry"] = _score(_asymmetry(out, x_mid) / H, 0.05, 0.15)
     order_ok = (out["head"][1] > out["neck"][1] > out["leftUpperArm"][1] - 0.05 * H
                 and out["hips"][1] > out["leftLowerLeg"][1] > out["leftFoot"][1])
     checks["joint_order"] = 1.0 if order_ok else 0.0
@@ -886,11 +1033,22 @@ def fit_skeleton(grid: VoxelGrid, settings: FitSettings = FitSettings()) -> Skel
     positions = np.stack([out[n_] for n_ in NAMES])
     confidence = float(min(checks.values()))
     fit = SkeletonFit(positions, confidence, checks,
-                      {k: (np.asarray(v).tolist() if not np.isscalar(v) else float(v))
+                      {k: (v if isinstance(v, str) else np.asarray(v).tolist() if not np.isscalar(v)
+                           else float(v))
                        for k, v in marks.items()})
     if confidence < s.min_confidence:
         worst = sorted(checks.items(), key=lambda kv: kv[1])[:3]
         raise RigError(f"the mesh does not look like a standing humanoid (confidence "
                        f"{confidence:.2f} < {s.min_confidence:.2f}; weakest checks: "
-                       + ", ".join(f"{k} {v:.2f}" for k, v in worst) + ")", confidence, checks)
+                       + ", ".join(f"{k} {v:.2f}" for k, v in worst) + ")" + _hint(worst[0][0]),
+                       confidence, checks)
     return fit
+
+
+def _hint(check: str) -> str:
+    """What to do about the failing ``check`` (empty where there is nothing to add)."""
+    if check.endswith(("_upper_arm", "_arm_junction", "_arm_length")):
+        return (": the arms could not be told apart from the torso (an arm held against the "
+                "body, or out of reach); capture the subject with the arms held away from the "
+                "body, in an A- or T-pose")
+    return ""
