@@ -31,9 +31,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 
 from capture.reconstruct import ReconstructSettings, reconstruct  # noqa: E402
-from capture.recording import Recording, RecordingError  # noqa: E402
-from capture.session import SessionSettings, ground_truth, simulated_session  # noqa: E402
-from capture.subjects import KEY_POSES  # noqa: E402
+from capture.recording import Recording  # noqa: E402
+from capture.session import ensure_simulated_session, ground_truth  # noqa: E402
 from capture.surface import surface_distance  # noqa: E402
 
 GOAL_MEAN_MM, GOAL_P95_MM = 3.0, 10.0
@@ -43,22 +42,6 @@ SAMPLES = 60000
 REGIONS = {"hands": ("Hand", "Thumb", "Index", "Middle", "Ring", "Little"), "forearms": ("LowerArm",),
            "upper arms": ("UpperArm", "Shoulder"), "head": ("head", "neck", "Eye", "jaw"),
            "feet": ("Foot", "Toes"), "legs": ("UpperLeg", "LowerLeg")}
-
-
-def ensure_session(root: Path, subject: str, frames: int) -> float | None:
-    """Simulate the full-configuration session into ``root`` unless it is there and
-    complete; returns the simulation's seconds (None when reused)."""
-    try:
-        rec = Recording(root)
-        rec.require_poses(KEY_POSES)
-        if all(len(rec.frame_records(p)) == frames for p in KEY_POSES):
-            return None
-    except RecordingError:
-        pass
-    t0 = time.perf_counter()
-    simulated_session(subject, root, reduced=False, prompt=lambda p: None,
-                      session_settings=SessionSettings(frames_per_pose=frames, progress=True))
-    return time.perf_counter() - t0
 
 
 def vertex_regions(subject) -> np.ndarray:
@@ -129,7 +112,7 @@ def main(argv=None) -> int:
     for subject in [s.strip() for s in a.subjects.split(",") if s.strip()]:
         default = a.out / f"session-{subject}-{a.frames_per_pose}"
         session = getattr(a, subject.replace("-", "_"), None) or default
-        sim = ensure_session(Path(session), subject, a.frames_per_pose)
+        sim = ensure_simulated_session(subject, Path(session), a.frames_per_pose)
         if sim is not None:
             print(f"{subject}: simulated {session} in {sim:.0f} s", flush=True)
         r = measure(Path(session), a.out / f"recon-{subject}", a.regions)

@@ -31,27 +31,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from capture.build import BuildSettings, build  # noqa: E402
 from capture.reconstruct import ReconstructSettings  # noqa: E402
-from capture.recording import Recording, RecordingError  # noqa: E402
-from capture.session import SessionSettings, simulated_session  # noqa: E402
-from capture.subjects import KEY_POSES  # noqa: E402
+from capture.session import ensure_simulated_session  # noqa: E402
 
 GOAL_S = 60.0
-
-
-def ensure_session(root: Path, subject: str, frames: int, reduced: bool) -> float | None:
-    """Simulate into ``root`` unless a complete session is there; the seconds, or None."""
-    try:
-        rec = Recording(root)
-        rec.require_poses(KEY_POSES)
-        if all(len(rec.frame_records(p)) == frames for p in KEY_POSES):
-            return None
-    except RecordingError:
-        pass
-    shutil.rmtree(root, ignore_errors=True)
-    t0 = time.perf_counter()
-    simulated_session(subject, root, reduced=reduced, prompt=lambda p: None,
-                      session_settings=SessionSettings(frames_per_pose=frames, progress=True))
-    return time.perf_counter() - t0
 
 
 def run(session: Path, library: Path, settings: BuildSettings, label: str) -> dict:
@@ -90,7 +72,7 @@ def main(argv=None) -> int:
                                     f"{'-reduced' if args.reduced else ''}")
     print(f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPUs, "
           f"Python {platform.python_version()}")
-    sim = ensure_session(session, args.subject, args.frames_per_pose, args.reduced)
+    sim = ensure_simulated_session(args.subject, session, args.frames_per_pose, reduced=args.reduced)
     print(f"session {session} ({args.subject}, 4 x {args.frames_per_pose} frames"
           f"{', 320x240' if args.reduced else ', 640x480'}): "
           f"{'reused' if sim is None else f'simulated in {sim:.1f} s (capture, not timed below)'}")

@@ -34,27 +34,11 @@ import numpy as np  # noqa: E402
 
 from capture.reconstruct import ReconstructSettings, reconstruct  # noqa: E402
 from capture.recording import Recording, RecordingError  # noqa: E402
-from capture.session import SessionSettings, ground_truth, simulated_session  # noqa: E402
+from capture.session import ensure_simulated_session, ground_truth  # noqa: E402
 from capture.subjects import KEY_POSES  # noqa: E402
 from capture.surface import surface_distance  # noqa: E402
 
 GOAL_S = 45.0
-
-
-def ensure_session(root: Path, subject: str, frames: int, reduced: bool) -> float | None:
-    """Simulate the session into ``root`` unless it is there and complete; returns the
-    simulation's seconds (None when reused)."""
-    try:
-        rec = Recording(root)
-        rec.require_poses(KEY_POSES)
-        if all(len(rec.frame_records(p)) == frames for p in KEY_POSES):
-            return None
-    except RecordingError:
-        pass
-    t0 = time.perf_counter()
-    simulated_session(subject, root, reduced=reduced, prompt=lambda p: None,
-                      session_settings=SessionSettings(frames_per_pose=frames, progress=True))
-    return time.perf_counter() - t0
 
 
 def bench_tsdf(root: Path, frames: int = 40) -> list[tuple[str, float, int]]:
@@ -109,7 +93,7 @@ def main(argv=None) -> int:
 
     session = args.session or args.out / f"capture-{Path(args.subject).stem}-{args.frames_per_pose}" \
         f"{'-reduced' if args.reduced else ''}"
-    sim_s = ensure_session(session, args.subject, args.frames_per_pose, args.reduced)
+    sim_s = ensure_simulated_session(args.subject, session, args.frames_per_pose, reduced=args.reduced)
     print(f"rapid-avatar capture benchmark  ({platform.python_version()}, {os.cpu_count()} CPUs, "
           f"{platform.machine()})")
     print(f"session: {session} ({args.frames_per_pose} frames per pose; "

@@ -358,3 +358,41 @@ def simulated_session(subject, out_dir, *, frames_per_pose: int = 200, seed: int
     settings = session_settings or SessionSettings(frames_per_pose=frames_per_pose)
     with SimulatedKinect(subject, sim) as sensor:
         return capture_session(sensor, out_dir, settings, prompt, recorded_at=recorded_at)
+
+
+def session_complete(root, frames_per_pose: int, poses=KEY_POSES) -> bool:
+    """True when ``root`` holds a recorded session with every pose of ``poses`` done
+    with exactly ``frames_per_pose`` frames."""
+    from .recording import Recording
+
+    try:
+        rec = Recording(root)
+        rec.require_poses(poses)
+        return all(len(rec.frame_records(p)) == frames_per_pose for p in poses)
+    except RecordingError:
+        return False
+
+
+def ensure_simulated_session(subject, root, frames_per_pose: int, *, reduced: bool = False,
+                             progress: bool = True) -> float | None:
+    """Simulate a session of ``subject`` into ``root`` unless a complete one with that
+    many frames is there (benchmarks reuse theirs). Returns the simulation's seconds, or
+    None when the session was reused. An interrupted session of the same protocol is
+    resumed; one recorded with another frame count is replaced."""
+    import json
+    import shutil
+
+    root = Path(root)
+    if session_complete(root, frames_per_pose):
+        return None
+    try:
+        info = json.loads((root / "session.json").read_text(encoding="utf-8"))
+        recorded = info["settings"]["frames_per_pose"]
+    except (OSError, ValueError, KeyError, TypeError):
+        recorded = None
+    if recorded != frames_per_pose:
+        shutil.rmtree(root, ignore_errors=True)
+    t0 = time.perf_counter()
+    simulated_session(subject, root, reduced=reduced, prompt=lambda p: None,
+                      session_settings=SessionSettings(frames_per_pose=frames_per_pose, progress=progress))
+    return time.perf_counter() - t0

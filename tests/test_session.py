@@ -266,3 +266,17 @@ def test_rgbd_conversion():
 
     with pytest.raises(SensorUnavailableError, match="not aligned"):
         _frame_from_rgbd(Misaligned, 1000.0, 0.0, "cam")
+
+
+def test_ensure_simulated_session_reuses_resumes_and_replaces(tmp_path):
+    from capture.session import ensure_simulated_session, session_complete
+
+    root = tmp_path / "s"
+    assert not session_complete(root, 2)
+    assert ensure_simulated_session("cleo", root, 2, reduced=True, progress=False) > 0
+    assert session_complete(root, 2) and not session_complete(root, 3)
+    stamp = (root / "frames.jsonl").stat().st_mtime_ns
+    assert ensure_simulated_session("cleo", root, 2, reduced=True, progress=False) is None
+    assert (root / "frames.jsonl").stat().st_mtime_ns == stamp           # reused untouched
+    assert ensure_simulated_session("cleo", root, 3, reduced=True, progress=False) > 0
+    assert session_complete(root, 3)                                     # another protocol: replaced
