@@ -38,7 +38,7 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 from avatars import Avatar
-from avatars.library import Library, LibraryError, SubjectExists, parse_time, validate_subject_id
+from avatars.library import Library, SubjectExists, parse_time, validate_subject_id
 
 from .reconstruct import ReconstructError, ReconstructSettings, reconstruct
 from .rigging import RigSettings, rig_mesh
@@ -251,14 +251,21 @@ def build(source, subject_id: str, library, *, captured_at=None,
         meta = {"source": origin, "quality": quality, "build": {"settings": settings.to_json()}}
 
         def add():
+            created = False
             if subject_id not in {s.id for s in lib.subjects()}:
                 try:
                     lib.add_subject(subject_id, display_name)
+                    created = True
                 except SubjectExists:  # another writer (a parallel build) made it meanwhile
                     pass
-            return lib.add_capture(subject_id, avatar, when, preview=image, scans=scans,
-                                   meta={**meta, "build": {**meta["build"], "stages_s": dict(st.times)}},
-                                   clips=retargeted)
+            try:
+                return lib.add_capture(subject_id, avatar, when, preview=image, scans=scans,
+                                       meta={**meta, "build": {**meta["build"], "stages_s": dict(st.times)}},
+                                       clips=retargeted)
+            except BaseException:
+                if created and not lib.captures(subject_id):  # leave no empty subject behind
+                    shutil.rmtree(lib.subject_path(subject_id), ignore_errors=True)
+                raise
 
         capture = st.run("library", add)
     finally:
@@ -304,4 +311,4 @@ def replace_name(clip, name: str):
 
 
 __all__ = ["BUILD_STAGES", "BuildError", "BuildResult", "BuildSettings", "build", "is_session",
-           "session_time", "LibraryError"]
+           "session_time"]

@@ -264,3 +264,22 @@ def test_build_from_a_mesh_file(tmp_path):
     assert record["meta"]["source"] == {"file": "scan.ply"}
     assert result.measurements["height_m"] == pytest.approx(subject.height, abs=1e-6)
     assert not (lib.latest("dee").path / "preview.png").exists()
+
+
+def test_library_stage_failure_leaves_no_new_subject(small_library, tmp_path, monkeypatch):
+    from capture.subjects import HumanShape, MeshingSettings, parametric_human
+
+    subject = parametric_human(HumanShape(height=1.7), MeshingSettings(voxel=0.02))
+    path = tmp_path / "scan.ply"
+    trimesh.Trimesh(subject.vertices, subject.faces, process=False).export(path)
+    before = tree(small_library.root)
+
+    def disk_full(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(Library, "add_capture", disk_full)
+    with pytest.raises(BuildError) as err:
+        build(path, "newcomer", small_library, settings=BuildSettings.fast(motions=False))
+    assert err.value.stage == "library" and "No space left" in str(err.value)
+    assert tree(small_library.root) == before
+    assert [s.id for s in small_library.subjects()] == ["tube"]
