@@ -28,7 +28,12 @@ not close (up to 29 degrees at a shoulder, 18 at a knee, 11 at the pelvis betwee
 last and first frames, and the retargeting's foot-plant IK, blind to the cycle, added a
 28 degree knee pop), so :func:`_convert` closes them (:func:`motions.ops.make_loop`,
 contact-aware) and retargets three cycles in a row, keeping the middle one.
-:func:`motions.ops.loop_seam_report` measures a seam.
+:func:`motions.ops.loop_seam_report` measures a seam. The walk and run cycles are also a
+half cycle stitched to its mirror image, and jump where the halves meet (walk frame 18 to
+19: 28.8 degrees at the left shoulder, 7 times its 95th-percentile change per frame, and
+1 cm sideways at the root; run frame 11 to 12: 10.9 degrees at the pelvis, 34 at the left
+shoulder); :func:`motions.ops.remove_jumps` takes that out of the source loop before
+retargeting (:func:`motions.ops.interior_jumps` finds such jumps).
 
 pybullet costs about 300 MB of virtualenv (a 103 MB wheel; 4.9 s to install from a
 local wheel cache here). Without it :func:`default_clips` raises
@@ -74,7 +79,8 @@ _TITLES = {
 _LOOPS = frozenset({"walk", "run", "turn"})
 #: Bump when the conversion changes in a way the code hash would not show.
 #: 2: walk, run and turn made seamless loops (motions.ops.make_loop).
-_FORMAT = 2
+#: 3: the jump in the middle of the walk and run cycles removed (motions.ops.remove_jumps).
+_FORMAT = 3
 
 
 class MotionSourceMissing(ImportError):
@@ -236,13 +242,15 @@ def _convert(name: str, source: Path, target: Skeleton) -> Clip:
     """Read, loop, retarget. The DeepMimic walk and run cycles do not close (their last
     frame differs from the first by up to 29 degrees at a shoulder, 18 at a knee, 11 at
     the pelvis), so looping clips are made seamless with :func:`motions.ops.make_loop`
-    on the source, the residual spread where it moves no planted foot. The loop is then
+    on the source, the residual spread where it moves no planted foot, and the jump in
+    the middle of the cycle is taken out the same way (:func:`motions.ops.remove_jumps`,
+    split evenly between the frames before and after it). The loop is then
     retargeted as ``_CYCLES`` cycles in a row and the middle one kept: the foot-plant IK
     sees the plant across the seam as one plant, so it closes too; a last
     :func:`~motions.ops.make_loop` removes what is left (a fraction of a degree)."""
     from . import deepmimic
     from .mapping import humanoid_map
-    from .ops import make_loop, repeat_loop
+    from .ops import make_loop, remove_jumps, repeat_loop
 
     try:
         from .retarget import retarget
@@ -258,6 +266,8 @@ def _convert(name: str, source: Path, target: Skeleton) -> Clip:
     if name in _LOOPS:
         plants, feet = _plants(clip, src_map)
         clip = make_loop(clip, max_trim=_MAX_TRIM, contacts=plants, feet=feet)
+        plants, _ = _plants(clip, src_map)
+        clip = remove_jumps(clip, contacts=plants, feet=feet)
         cycles = _CYCLES
     clip = _bend(clip, degrees)
     turning = degrees != 0

@@ -591,6 +591,195 @@ def repeat_loop(clip: Clip, count: int, keep_turn: bool = False, name: str | Non
                 name=name or clip.name, contacts=contacts)
 
 
+# -- interior discontinuities ------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Jump:
+    """A discontinuity inside a clip, found by :func:`interior_jumps`.
+
+    frame: the jump is the change from frame ``frame`` to ``frame + 1``.
+    joint: the joint's name.
+    degrees: that change (the rotation angle between the two frames).
+    typical: degrees, the joint's 95th-percentile per-frame change over the clip.
+    excess: degrees, how far the change's rotation vector is from the mean of its two
+        neighbours' (half the second difference of the per-frame change).
+    score: ``excess`` over the joint's robust spread of it (see :func:`interior_jumps`).
+    """
+
+    frame: int
+    joint: str
+    degrees: float
+    typical: float
+    excess: float
+    score: float
+
+
+def _jump_scores(clip: Clip, loop: bool, floor: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-frame changes (S, J) in degrees, their excess over the neighbours' mean (S, J)
+    in degrees and its score (S, J), for the steps that have two neighbours (all T - 2
+    played steps of a loop, the wrap's neighbours included; steps 1 .. T-3 otherwise,
+    rows 0 and -1 then being 0)."""
+    r = clip.rotations
+    steps = _steps(r[:-1] if loop else r)                       # a loop plays 0 .. T-2, then 0
+    if loop:
+        wrap = _log(quat.multiply(quat.conjugate(r[-2]), r[0]))[None]
+        steps = np.concatenate([steps, wrap])                      # (T-1, J, 3), cyclic
+        around = np.concatenate([steps[-1:], steps, steps[:1]])
+        excess = np.linalg.norm(steps - 0.5 * (around[:-2] + around[2:]), axis=-1)
+    else:
+        excess = np.zeros(steps.shape[:2])
+        excess[1:-1] = np.linalg.norm(steps[1:-1] - 0.5 * (steps[:-2] + steps[2:]), axis=-1)
+    mag = np.degrees(np.linalg.norm(steps, axis=-1))
+    excess = np.degrees(excess)
+    spread = np.maximum(np.median(excess if loop else excess[1:-1], axis=0), floor)
+    return mag, excess, excess / spread
+
+
+def interior_jumps(clip: Clip, factor: float = 8.0, loop: bool = True, floor: float = 0.25) -> list[Jump]:
+    """Discontinuities inside a clip: frame steps where a joint's rotation jumps rather
+    than moves fast (a mocap cycle stitched from two halves, a bad splice).
+
+    A joint's per-frame change (rotation vector from frame t to t + 1, its local frame)
+    is a jump when (1) it differs from the mean of its two neighbouring changes (the
+    second difference of the change, i.e. the joint's jerk) by more than ``factor`` times
+    the joint's robust spread of that difference (its median over the clip, floored at
+    ``floor`` degrees), (2) it is larger than both neighbouring changes and (3) larger
+    than the joint's 95th-percentile change over the clip. Fast smooth motion has a
+    small second difference, a velocity kink (a foot strike) is not larger than both
+    sides, and a sharp but small peak of a joint's speed is not among its largest
+    changes; a pose step is all three. On the DeepMimic cycles the stitch scores 10 to
+    106, a foot strike about 5, and the retargeted walk's sharpest knee motion 8.3 (a
+    borderline false positive: its change is 1.1 times its 95th percentile). A jump
+    against the joint's motion, which makes its change smaller, is not reported.
+
+    loop: the clip is a loop (its last frame stands for the first): the steps next to
+        the wrap take the wrap as their neighbour; the wrap itself is not reported (see
+        :func:`loop_seam_report`). Otherwise the first and last steps are not judged.
+    Returns the jumps, largest score first. Needs at least 4 frames.
+    """
+    t = clip.frame_count
+    if t < 4:
+        raise ClipError(f"interior_jumps: needs at least 4 frames, got {t}")
+    if not (np.isfinite(factor) and factor > 0):
+        raise ClipError(f"factor: must be a positive number, got {factor!r}")
+    mag, excess, score = _jump_scores(clip, loop, floor)
+    around = np.pad(mag, ((1, 1), (0, 0)), mode="wrap" if loop else "edge")
+    p95 = np.percentile(mag, 95, axis=0)
+    hit = (score > factor) & (mag > around[:-2]) & (mag > around[2:]) & (mag > p95)
+    if loop:
+        hit[-1] = False                                             # the wrap
+    names = clip.skeleton.names
+    found = [Jump(int(s), names[j], float(mag[s, j]), float(p95[j]), float(excess[s, j]), float(score[s, j]))
+             for s, j in np.argwhere(hit)]
+    return sorted(found, key=lambda jump: -jump.score)
+
+
+def _close_jump(clip: Clip, frame: int, joints: np.ndarray, contacts, feet, before: float) -> Clip:
+    """``clip`` (a straight loop) with the change of ``joints`` (K,) from ``frame`` to
+    ``frame + 1`` made the mean of its two neighbouring changes, by loop closure with the
+    jump at the wrap (see :func:`remove_jumps`): the share ``before`` of the excess bends
+    the frames before the jump, the rest (the cycle played backwards) the frames after it."""
+    n = clip.frame_count - 1
+    out = clip
+    passes = []
+    if before > 0:
+        passes.append(((frame + 1 + np.arange(n + 1)) % n, before))         # ends on the jump
+    if before < 1:
+        passes.append(((frame + n - np.arange(n + 1)) % n, 1.0))            # backwards: the rest
+    for order, share in passes:                                  # one or two
+        r = out.rotations[order]                                  # the jump is the last step
+        steps = _steps(r)
+        excess = steps[-1, joints] - 0.5 * (steps[-2, joints] + steps[0, joints])     # (K, 3)
+        r[-1, joints] = quat.multiply(r[-2, joints], _exp(steps[-1, joints] - share * excess))
+        rc = Clip(out.skeleton, out.fps, r, out.root_translation[order], name=out.name)
+        cs = None if contacts is None else contacts[order]
+        fixed = make_loop(rc, contacts=cs, feet=feet if cs is not None else None)
+        back = np.argsort(order[:-1])                             # rotated index of each old frame
+        out = out.replace(rotations=np.concatenate([fixed.rotations[back], fixed.rotations[back[:1]]]))
+    return out
+
+
+def _root_step_excess(root: np.ndarray) -> np.ndarray:
+    """(n,) metres: how far each step of a straight loop's root (n + 1, 3) is from the
+    mean of its two neighbouring steps (cyclic: the last step is followed by the first)."""
+    d = np.diff(root, axis=0)
+    return np.linalg.norm(d - 0.5 * (np.roll(d, 1, axis=0) + np.roll(d, -1, axis=0)), axis=-1)
+
+
+def _smooth_root_step(root: np.ndarray, frame: int) -> np.ndarray:
+    """(n + 1, 3) a straight loop's root positions with the step from ``frame`` to
+    ``frame + 1`` made the mean of its neighbours', the excess spread evenly over all
+    steps: the total travel (the stride) and the seam are unchanged."""
+    d = np.diff(root, axis=0)
+    n = len(d)
+    excess = d[frame] - 0.5 * (d[frame - 1] + d[(frame + 1) % n])                 # (3,)
+    d = d + excess / n
+    d[frame] -= excess
+    return np.concatenate([root[:1], root[0] + np.cumsum(d, axis=0)])
+
+
+def remove_jumps(clip: Clip, factor: float = 8.0, contacts=None, feet=None, passes: int = 3,
+                 before: float = 0.5, root_floor: float = 1e-3, name: str | None = None) -> Clip:
+    """A straight loop (last frame = first, the root one stride on) with the jumps of
+    :func:`interior_jumps` (``factor`` as there) taken out by contact-aware loop closure.
+
+    A jump's excess is its change less the mean of its two neighbouring changes. For
+    each frame with jumps (largest score first) the cycle is rotated to start just after
+    the jump, so the jump sits at the wrap; the jumping joints' pose at the end is turned
+    back by the share ``before`` of the excess, and :func:`make_loop` spreads that over
+    the cycle (``contacts``, (T, 2) bool, left/right, ``True`` for the clip's own, and
+    ``feet``: where no foot that the joint moves is planted). The rest of the excess is
+    taken out the same way with the cycle played backwards, so it bends the frames after
+    the jump. Then the cycle is rotated back. ``before`` = 1 keeps the pose of the frame
+    after the jump and bends the frames before it, 0 the other way round; the default
+    0.5 splits the jump evenly between the two sides (neither is taken to be right, and
+    each frame moves by at most about half the excess). Without contacts each pass's
+    change grows linearly over the cycle.
+
+    Where the root's position jumps (a step, the wrap's included, differs from the mean
+    of its two neighbours by more than ``factor`` times the median of that difference,
+    floored at ``root_floor`` metres), the step is made the mean and the difference
+    spread evenly over the cycle's steps, so the stride is kept. Other joints, the
+    cadence and the loop's pose at the seam are unchanged, the root's facing only by the
+    constant turn of make_loop's ``keep_facing``. Each pass closes every frame found,
+    then re-detects, up to ``passes`` passes. An excess of ``d`` degrees in a cycle of
+    ``n`` frame intervals changes a free joint's other per-frame changes by up to
+    ``d / n`` (the planted-foot ramp bunches it where the foot is free, at up to the
+    joint's median change per frame).
+
+    For a turning loop, remove jumps before bending it (as :mod:`motions.defaults` does).
+    Contacts of the clip (when present) are kept as they are.
+    """
+    if contacts is True:
+        contacts = clip.contacts
+    if contacts is not None:
+        contacts = as_array(ClipError, "contacts", contacts, bool, (clip.frame_count, 2))
+        if feet is None or len(feet) != 2:
+            raise ClipError("feet: contacts need the (left, right) foot joints")
+        try:
+            feet = [int(f) if isinstance(f, (int, np.integer)) else clip.skeleton.index[f] for f in feet]
+        except KeyError as exc:
+            raise ClipError(f"feet: no joint {exc} in the skeleton") from None
+    if not 0 <= before <= 1:
+        raise ClipError(f"before: must be a fraction within [0, 1], got {before!r}")
+    idx = clip.skeleton.index
+    out = clip
+    for _ in range(passes):                                     # a few passes
+        found = interior_jumps(out, factor)
+        excess = _root_step_excess(out.root_translation)
+        steps = np.flatnonzero(excess > factor * max(float(np.median(excess)), root_floor))
+        if not found and not len(steps):
+            break
+        for frame in dict.fromkeys(j.frame for j in found):    # the jump frames, largest score first
+            joints = np.array(sorted({idx[j.joint] for j in found if j.frame == frame}))
+            out = _close_jump(out, frame, joints, contacts, feet, before)
+        for frame in steps[np.argsort(-excess[steps])]:          # the root's position steps
+            out = out.replace(root_translation=_smooth_root_step(out.root_translation, int(frame)))
+    return Clip(clip.skeleton, clip.fps, out.rotations, out.root_translation, name=name or clip.name,
+                contacts=clip.contacts)
+
+
 # -- mirroring -------------------------------------------------------------------------------
 
 _SIDE_SWAPS = tuple((re.compile(p), r) for p, r in (

@@ -10,11 +10,13 @@ from motions.ops import (
     apply_root_motion,
     blend,
     heading,
+    interior_jumps,
     loop_cut,
     loop_seam_report,
     make_loop,
     mirror,
     mirror_pairs,
+    remove_jumps,
     repeat_loop,
     resample,
     split_root_motion,
@@ -547,3 +549,129 @@ def test_repeat_loop_carries_each_cycle_on(turn):
     assert angles(mid.rotations[:, 1:], clip.rotations[:, 1:]).max() < 1e-9
     with pytest.raises(ClipError, match="count"):
         repeat_loop(clip, 0)
+
+
+# -- interior jumps ---------------------------------------------------------------------------
+
+
+def stitched(clip, joint, frame, degrees=15.0):
+    """``clip`` (a loop) with a jump of ``degrees`` in ``joint`` from ``frame`` to
+    ``frame + 1``, as where two mocap halves were stitched: from ``frame + 1`` on the
+    joint is turned by ``degrees`` about the axis it moves about there (a jump along its
+    motion), easing back to 0 at the last frame (so the loop's own seam stays closed).
+    Returns the clip and the offsets (T,) degrees."""
+    n = clip.frame_count - 1
+    t = np.arange(n + 1)
+    w = np.where(t > frame, (n - t) / (n - frame - 1), 0.0) * degrees
+    j = clip.skeleton.index[joint]
+    rot = np.array(clip.rotations)
+    step = Rotation.from_quat(quat.multiply(quat.conjugate(rot[frame, j]), rot[frame + 1, j])).as_rotvec()
+    axis = step / np.linalg.norm(step)
+    turn = Rotation.from_rotvec(np.radians(w)[:, None] * axis).as_quat()
+    rot[:, j] = quat.multiply(rot[:, j], turn)
+    return clip.replace(rotations=rot), w
+
+
+def steps_deg(clip):
+    """(T - 1, J) degrees from each frame to the next."""
+    return angles(clip.rotations[:-1], clip.rotations[1:])
+
+
+def test_interior_jumps_finds_an_injected_step_and_nothing_in_smooth_motion():
+    sk = canonical_skeleton()
+    for seed in range(4):                                        # smooth loops, slow to fast
+        for amplitude in (0.3, 0.8, 1.2):
+            clean = cyclic_clip(sk, seed=seed, amplitude=amplitude)
+            assert interior_jumps(clean) == [] and interior_jumps(clean, loop=False) == []
+    clean = cyclic_clip(sk, seed=2)
+    bad, _ = stitched(clean, "leftUpperLeg", 17)
+    for loop in (True, False):
+        found = interior_jumps(bad, loop=loop)
+        assert [(j.frame, j.joint) for j in found] == [(17, "leftUpperLeg")]
+        jump = found[0]
+        assert jump.degrees == pytest.approx(steps_deg(bad)[17, sk.index["leftUpperLeg"]])
+        assert jump.degrees > jump.typical and jump.score > 8
+        assert jump.excess == pytest.approx(15.0, abs=1.5)          # the step less its neighbours' mean
+    # a jump in a slow joint is still found; a smaller one scores less
+    small, _ = stitched(clean, "rightLowerArm", 9, degrees=8.0)
+    assert [(j.frame, j.joint) for j in interior_jumps(small)] == [(9, "rightLowerArm")]
+    with pytest.raises(ClipError, match="at least 4 frames"):
+        interior_jumps(clean.slice(0, 3))
+    with pytest.raises(ClipError, match="factor"):
+        interior_jumps(clean, factor=0)
+
+
+@pytest.mark.parametrize("before", [0.5, 1.0, 0.0])
+def test_remove_jumps_takes_out_an_injected_step(before):
+    sk = canonical_skeleton()
+    clean = cyclic_clip(sk, seed=2)
+    n, k, degrees = clean.frame_count - 1, 17, 15.0
+    bad, _ = stitched(clean, "leftUpperLeg", k, degrees)
+    j = sk.index["leftUpperLeg"]
+    excess = interior_jumps(bad)[0].excess          # the step less its neighbours' mean, ~ degrees
+    fixed = remove_jumps(bad, before=before)
+    assert interior_jumps(fixed) == []
+    assert fixed.frame_count == bad.frame_count and fixed.name == bad.name
+    s_clean, s_bad, s_fixed = steps_deg(clean), steps_deg(bad), steps_deg(fixed)
+    assert s_bad[k, j] > s_clean[k, j] + 5                       # the jump
+    # bound: the stitch added degrees / (n - k - 1) to every later step, the closure adds
+    # its excess / n to every step: each step of the joint is within the sum of the clean loop's
+    assert np.abs(s_fixed[:, j] - s_clean[:, j]).max() <= degrees / (n - k - 1) + 1.05 * excess / n
+    others = np.arange(sk.joint_count) != j
+    assert angles(fixed.rotations[:, others], bad.rotations[:, others]).max() < 1e-9   # untouched
+    np.testing.assert_array_equal(fixed.root_translation, bad.root_translation)
+    # the frames either side of the jump move by their share of the excess
+    moved = angles(fixed.rotations[[k, k + 1], j], bad.rotations[[k, k + 1], j])
+    np.testing.assert_allclose(moved, [before * excess, (1 - before) * excess], atol=0.05 * excess + 1e-9)
+    # the loop stays closed and its wrap changes by the joint's share of the excess at most
+    r0, r1 = loop_seam_report(bad), loop_seam_report(fixed)
+    assert r1.pop.max() < 1e-6
+    np.testing.assert_allclose(r1.seam_step[others], r0.seam_step[others], atol=1e-9)
+    assert abs(r1.seam_step[j] - r0.seam_step[j]) <= 1.05 * excess / n
+    assert angles(remove_jumps(clean).rotations, clean.rotations).max() < 1e-9   # nothing to take out
+    with pytest.raises(ClipError, match="before"):
+        remove_jumps(bad, before=1.5)
+
+
+def test_remove_jumps_smooths_a_root_step_and_keeps_the_stride():
+    sk = canonical_skeleton()
+    clean = cyclic_clip(sk, seed=3)
+    n, k = clean.frame_count - 1, 11
+    t = np.arange(n + 1)
+    root = np.array(clean.root_translation)
+    root[:, 0] += np.where(t > k, (n - t) / (n - k - 1), 0.0) * 0.02     # a 2 cm sideways step
+    bad = clean.replace(root_translation=root)
+    fixed = remove_jumps(bad)
+    np.testing.assert_allclose(fixed.root_translation[-1] - fixed.root_translation[0],
+                               bad.root_translation[-1] - bad.root_translation[0], atol=1e-12)
+    step = np.diff(fixed.root_translation, axis=0)
+    ref = np.diff(clean.root_translation, axis=0)
+    # the 2 cm step is gone; the rest moved by the stitch's 2 cm / (n - k - 1) per step and
+    # the closure's (about 2 cm) / n
+    assert np.abs(np.diff(bad.root_translation, axis=0) - ref).max() > 0.019
+    assert np.abs(step - ref).max() <= 0.02 / (n - k - 1) + 0.02 / n + 1e-9
+    assert angles(fixed.rotations, bad.rotations).max() < 1e-9
+    r = loop_seam_report(fixed)
+    assert r.pop.max() < 1e-6 and np.linalg.norm(r.root_velocity_jump) <= 1.5 * r.root_velocity_change_p95
+
+
+def test_remove_jumps_keeps_planted_feet_where_they_were():
+    sk = canonical_skeleton()
+    bad, _ = stitched(cyclic_clip(sk, seed=6), "leftUpperLeg", 17, 12.0)
+    contacts = np.zeros((bad.frame_count, 2), bool)
+    contacts[22:29, 0] = True                                    # left planted after the jump
+    contacts[3:9, 1] = True
+    feet = [sk.index["leftFoot"], sk.index["rightFoot"]]
+
+    def feet_at(clip):
+        return kinematics.forward_kinematics(sk, clip.rotations, clip.root_translation)[:, feet][..., :3, 3]
+
+    aware = remove_jumps(bad, contacts=contacts, feet=("leftFoot", "rightFoot"))
+    blind = remove_jumps(bad)
+    assert interior_jumps(aware) == [] and interior_jumps(blind) == []
+    p, pa, pb = feet_at(bad), feet_at(aware), feet_at(blind)
+    assert np.abs(pa[22:29, 0] - p[22:29, 0]).max() < 1e-9       # the plant is untouched
+    assert np.abs(pb[22:29, 0] - p[22:29, 0]).max() > 0.005      # which a plain ramp is not
+    assert loop_seam_report(aware).pop.max() < 1e-6
+    with pytest.raises(ClipError, match="feet: contacts need"):
+        remove_jumps(bad, contacts=contacts)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from motions import canonical_skeleton, defaults, detect_contacts, forward_kinematics, quat
-from motions.ops import loop_seam_report
+from motions.ops import interior_jumps, loop_seam_report
 
 
 @pytest.fixture(scope="module")
@@ -167,7 +167,11 @@ def test_closing_the_loop_keeps_stride_cadence_and_plants(clips, name):
     a, b = _runtime_contacts(old), _runtime_contacts(new)
     assert np.abs(a.sum(axis=0) - b.sum(axis=0)).max() <= 2, (a.sum(axis=0), b.sum(axis=0))
     onset = [int(np.flatnonzero(c[:, 0] & ~np.roll(c[:, 0], 1))[0]) for c in (a, b)]
-    assert abs(onset[0] - onset[1]) <= 1                                  # the runtime's phase 0
+    # the runtime's phase 0, within 2 frames: the jump in the middle of the DeepMimic walk
+    # (test_the_cycles_have_no_jump_inside) kicks the landing left foot the frame before it
+    # plants (turn: from 0.6 up to 1.1 m/s), which delays its plant; without the jump the
+    # turn's left foot slows down steadily and plants 2 frames sooner (walk: 0, run: 1)
+    assert abs(onset[0] - onset[1]) <= 2
     # the plants the retargeting's IK held stay still
     s = new.skeleton
     p = forward_kinematics(s, new.rotations, new.root_translation)[:, [s.index["leftFoot"], s.index["rightFoot"]]]
@@ -181,3 +185,37 @@ def test_the_format_version_is_in_the_cache_key(monkeypatch):
     key = defaults._code_hash()
     monkeypatch.setattr(defaults, "_FORMAT", defaults._FORMAT + 1)
     assert defaults._code_hash() != key
+
+
+def _worst_step(clip):
+    """The largest per-frame change inside a clip (frames 0 .. T-2: for a loop, all but
+    the wrap) over its joint's 95th percentile of them, floored at 0.5 degree: (ratio,
+    frame, joint). Also the steps (T-2, J) and the percentiles (J,), degrees."""
+    r = clip.rotations[:-1]
+    d = quat.multiply(quat.conjugate(r[:-1]), r[1:])
+    step = np.degrees(2 * np.arctan2(np.linalg.norm(d[..., :3], axis=-1), np.abs(d[..., 3])))
+    p95 = np.maximum(np.percentile(step, 95, axis=0), 0.5)
+    ratio = step / p95
+    t, j = np.unravel_index(np.argmax(ratio), ratio.shape)
+    return float(ratio[t, j]), int(t), clip.skeleton.names[j], step, p95
+
+
+@pytest.mark.parametrize("name", ["walk", "run", "turn"])
+def test_the_cycles_have_no_jump_inside(clips, name):
+    """The DeepMimic cycles are a half cycle stitched to its mirror image, and jump where
+    they meet (walk frame 18 -> 19: 28.8 degrees at the left shoulder, 7.1 times its 95th
+    percentile change; run 11 -> 12: 10.9 degrees at the pelvis, 1.9 times). Bound: no
+    joint changes from one frame to the next by more than 1.5 times its own 95th
+    percentile (as the seam, test_the_cycles_loop_without_a_seam); the sharpest natural
+    motion, a foot strike, reaches 1.4."""
+    old, new = _unlooped(name), clips[name]
+    ratio, frame, joint, *_ = _worst_step(old)
+    assert ratio > 1.5, (frame, joint, ratio)                     # the jump, before
+    ratio, frame, joint, step, p95 = _worst_step(new)
+    assert ratio <= 1.5, (frame, joint, ratio)
+    found = interior_jumps(old, loop=False)
+    assert found
+    idx = new.skeleton.index
+    for jump in found:                                            # each now changes as it typically does
+        assert step[jump.frame, idx[jump.joint]] <= p95[idx[jump.joint]], jump
+    assert not [j for j in interior_jumps(new) if (j.frame, j.joint) in {(f.frame, f.joint) for f in found}]
