@@ -19,8 +19,6 @@ in the same run, the baseline for what the deterministic default costs.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import shutil
 import sys
 import time
@@ -28,6 +26,8 @@ from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import machine  # noqa: E402  (benchmarks/machine.py, beside this script)
 
 from capture.build import BuildSettings, build  # noqa: E402
 from capture.reconstruct import ReconstructSettings  # noqa: E402
@@ -70,8 +70,7 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     session = args.session or Path(f"bench-output/build-{args.subject}-{args.frames_per_pose}"
                                     f"{'-reduced' if args.reduced else ''}")
-    print(f"machine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPUs, "
-          f"Python {platform.python_version()}")
+    print(f"machine: {machine.describe()}")
     sim = ensure_simulated_session(args.subject, session, args.frames_per_pose, reduced=args.reduced)
     print(f"session {session} ({args.subject}, 4 x {args.frames_per_pose} frames"
           f"{', 320x240' if args.reduced else ', 640x480'}): "

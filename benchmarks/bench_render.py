@@ -28,8 +28,6 @@ on this kind of machine: Panda3D, CesiumMan, 100 actors, 68 ms hardware skinning
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import tempfile
@@ -40,6 +38,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import machine  # noqa: E402  (benchmarks/machine.py, beside this script)
 
 from avatars.synthetic import bend_clip_rotations, tube_avatar  # noqa: E402
 from motions import Clip, forward_kinematics  # noqa: E402
@@ -56,18 +56,6 @@ from runtime import (  # noqa: E402
 )
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "gltf" / "CesiumMan.glb"
-
-
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} CPUs visible, {platform.system()} {platform.release()}"
 
 
 def load_character():
@@ -210,8 +198,7 @@ def main(argv=None):
     name, av, clip = load_character()
     with GLContext(w, h) as g, Renderer(g) as r, Renderer(g, RenderSettings(baked_palette=False)) as r_vs:
         print(f"GL renderer: {g.renderer_name}  ({g.ctx.info['GL_VERSION']})")
-        print(f"machine: {machine()}; load average {' '.join(f'{x:.2f}' for x in os.getloadavg())} "
-              f"(other processes share these cores: compare rows of one run)")
+        print(f"machine: {machine.describe()} (other processes share these cores: compare rows of one run)")
         print(f"character: {name}, {av.mesh.vertex_count:,} vertices, {av.mesh.face_count:,} triangles, "
               f"{av.skeleton.joint_count} joints; frame {w}x{h}")
         scene = Scene(r, av, clip, r_vs)

@@ -24,8 +24,6 @@ skinning, 95 ms with CPU skinning (about 20 characters fit 60 fps).
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import sys
 import time
@@ -35,24 +33,13 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+import machine  # noqa: E402  (benchmarks/machine.py, beside this script)
+
 from runtime import GLContext, Renderer, cpu_skin, instance_matrices  # noqa: E402
 from runtime.population import Population, load_gltf_kind, make_kind, mannequin_avatar  # noqa: E402
 from runtime.scene import CrowdScene, SceneSettings  # noqa: E402
 
 CESIUM = Path(__file__).resolve().parents[2] / "shared" / "data" / "gltf" / "CesiumMan.glb"
-
-
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} CPUs visible, load average " + \
-        " ".join(f"{x:.2f}" for x in os.getloadavg())
 
 
 def character():
@@ -187,7 +174,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     size = tuple(int(x) for x in a.size.lower().split("x"))
     kind, name = character()
-    print(f"machine: {machine()} (other processes share these cores: compare rows of one run)")
+    print(f"machine: {machine.describe()} (other processes share these cores: compare rows of one run)")
     print(f"character: {name}, {kind.avatar.mesh.vertex_count:,} vertices, {kind.clips.skeleton.joint_count} "
           f"joints; walk {kind.clips.speeds[0]:.2f} m/s, run {kind.clips.speeds[1]:.2f} m/s")
     cpu_updates(kind, [int(x) for x in a.counts.split(",")], a.near, a.frames)
