@@ -1,20 +1,22 @@
 """Auto-rigging timings and memory (printed, never asserted).
 
-    python benchmarks/bench_rig.py [--vertices 334000] [--repeats 1]
+    python benchmarks/bench_rig.py [--vertices 120000,334000] [--repeats 1]
 
-Rigs the MakeHuman body (13,380 vertices) and a subdivided copy of it (about 334K
-vertices, ``trimesh.remesh.subdivide_to_size``), with both weight methods, each case in
+Rigs the MakeHuman body (13,380 vertices) and subdivided copies of it (about 120K and
+334K vertices, ``trimesh.remesh.subdivide_to_size``), with both weight methods, each case in
 a fresh subprocess so that its peak resident memory (``ru_maxrss``) is its own. Per
 stage: wall time (voxelize, skeleton, weights, assemble), the peak memory above the
 process's baseline after imports and mesh loading, and the joint error against the
 MakeHuman joint cubes. Goals: <= 1 s at 13K, <= 10 s and <= 1 GB at 334K, on 2 cores.
-Pinocchio's figures on this kind of machine (REFERENCES.md) are printed beside them.
+Pinocchio's figures on this kind of machine (the issue: 1.9 s at 13K, 22.6 s at 120K,
+106 s and 1.65 GB at 334K) are printed beside them.
 
 Then the joint accuracy of the skeleton fit (mean / max distance to the true joints,
 cm, and the fit's wall time) on every MakeHuman body of ``bodies.json``, the body with
 its helper groups, and the project's parametric humans (``capture.subjects``) of
 several heights, shoulder widths and girths; on those the head joint is reported apart
-(a convention: theirs is the canonical 0.88 H at the chin, ours MakeHuman's skull base).
+(their head joint is placed by a proportion of the height at the skull base, where
+MakeHuman's is, not measured on a mesh).
 
 Needs ``../shared/data/makehuman`` (skips with a message when it is absent).
 """
@@ -34,8 +36,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-PINOCCHIO = {"13k": "1.9 s, 53 MB", "334k": "106 s, 1.65 GB (95 s in the weight solve's ordering)",
-             "joint error": "3.2 cm mean"}
+PINOCCHIO = {"13k": "1.9 s, 53 MB", "120k": "22.6 s",
+             "334k": "106 s, 1.65 GB (95 s in the weight solve's ordering)", "joint error": "3.2 cm mean"}
 
 
 def _subdivided(vertices, faces, target: int):
@@ -46,7 +48,7 @@ def _subdivided(vertices, faces, target: int):
     return trimesh.remesh.subdivide_to_size(vertices, faces, max_edge=edge, max_iter=20)
 
 
-def run_case(size: str, method: str, target: int) -> dict:
+def run_case(target: int, method: str) -> dict:
     """One case, in this process (the child): rig and report."""
     import numpy as np
 
@@ -55,7 +57,7 @@ def run_case(size: str, method: str, target: int) -> dict:
 
     body = mt.truth_body()
     v, f = body.vertices, body.faces
-    if size == "big":
+    if target:
         v, f = _subdivided(v, f, target)
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     settings = RigSettings(weights=WeightSettings(method=method))
@@ -71,14 +73,14 @@ def run_case(size: str, method: str, target: int) -> dict:
             "max_err_cm": float(err.max() * 100), "confidence": report.confidence}
 
 
-def traced_stages(size: str, method: str, target: int) -> dict:
+def traced_stages(target: int, method: str) -> dict:
     """Per-stage peak traced (numpy/Python) allocation, in a second child."""
     from capture.rigging import RigSettings, WeightSettings, rig_mesh
     from capture.rigging import makehuman_truth as mt
 
     body = mt.truth_body()
     v, f = body.vertices, body.faces
-    if size == "big":
+    if target:
         v, f = _subdivided(v, f, target)
     _, report = rig_mesh(v, f, settings=RigSettings(weights=WeightSettings(method=method),
                                                     trace_memory=True))
@@ -130,27 +132,26 @@ def accuracy() -> list[tuple]:
 
 
 def child(args) -> None:
-    out = run_case(args.size, args.method, args.vertices) if args.what == "run" else \
-        traced_stages(args.size, args.method, args.vertices)
+    out = run_case(args.size, args.method) if args.what == "run" else traced_stages(args.size, args.method)
     print(json.dumps(out))
 
 
-def spawn(what: str, size: str, method: str, target: int) -> dict:
-    cmd = [sys.executable, __file__, "--child", what, "--size", size, "--method", method,
-           "--vertices", str(target)]
+def spawn(what: str, target: int, method: str) -> dict:
+    cmd = [sys.executable, __file__, "--child", what, "--size", str(target), "--method", method]
     proc = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT,
                           env={**os.environ, "PYTHONWARNINGS": "ignore"})
     if proc.returncode != 0:
-        raise RuntimeError(f"case {size}/{method} failed:\n{proc.stderr[-2000:]}")
+        raise RuntimeError(f"case {target or 'native'}/{method} failed:\n{proc.stderr[-2000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--vertices", type=int, default=334_000, help="size of the subdivided body")
+    ap.add_argument("--vertices", default="120000,334000",
+                    help="sizes of the subdivided bodies, comma-separated")
     ap.add_argument("--repeats", type=int, default=1, help="runs per case (best wall time kept)")
     ap.add_argument("--child", choices=["run", "trace"], help=argparse.SUPPRESS)
-    ap.add_argument("--size", default="small", help=argparse.SUPPRESS)
+    ap.add_argument("--size", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--method", default="heat", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
@@ -167,11 +168,12 @@ def main() -> None:
     print(f"bench_rig: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"Python {platform.python_version()}")
     rows = []
-    for size in ("small", "big"):
+    sizes = [0] + [int(n) for n in str(args.vertices).split(",") if n.strip()]
+    for target in sizes:
         for method in ("heat", "geodesic"):
-            runs = [spawn("run", size, method, args.vertices) for _ in range(max(1, args.repeats))]
+            runs = [spawn("run", target, method) for _ in range(max(1, args.repeats))]
             best = min(runs, key=lambda r: r["wall_s"])
-            best["stage_peak_mb"] = spawn("trace", size, method, args.vertices)
+            best["stage_peak_mb"] = spawn("trace", target, method)
             rows.append(best)
     print()
     head = (f"{'vertices':>9} {'weights':>8} {'total s':>8} {'voxel s':>8} {'skel s':>7} {'wts s':>7} "
@@ -191,7 +193,7 @@ def main() -> None:
               + ", ".join(f"{k} {v:.0f}" for k, v in r["stage_peak_mb"].items()))
     print()
     print("goals: <= 1 s at 13K; <= 10 s and <= 1 GB at 334K (2 cores)")
-    print(f"Pinocchio here: 13K {PINOCCHIO['13k']}; 334K {PINOCCHIO['334k']}; "
+    print(f"Pinocchio here: 13K {PINOCCHIO['13k']}; 120K {PINOCCHIO['120k']}; 334K {PINOCCHIO['334k']}; "
           f"joints {PINOCCHIO['joint error']} from the MakeHuman truth")
     print()
     print("joint accuracy of the skeleton fit (cm; bound: mean <= 1.5, max <= 4; parametric humans: "
