@@ -101,7 +101,12 @@ def cmd_library_timeline(args) -> int:
     from avatars.timeline import format_table, timeline_report, write_html, write_plot
 
     report = timeline_report(_library(args), args.subject)
-    if args.json:
+    if args.json and args.trends:
+        from avatars.trend import report_trends
+
+        _print_json({"captures": report.to_json(),
+                     "trends": [t.to_json() for t in report_trends(report).values()]})
+    elif args.json:
         _print_json(report.to_json())
     else:
         print(format_table(report))
@@ -430,6 +435,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="OUT.png", help="write a matplotlib plot of the timeline")
     s.add_argument("--html", metavar="OUT.html", help="write a self-contained page: previews, "
                    "plot and table")
+    s.add_argument("--trends", action="store_true", help="with --json: an object of the captures "
+                   "and each measurement's trend (rate, 95%% interval, scatter)")
     s.set_defaults(func=cmd_library_timeline)
     s = with_lib(lsub.add_parser("add", help="add a rigged glTF/GLB as a capture"))
     s.add_argument("file")

@@ -32,6 +32,7 @@ from datetime import datetime, timedelta
 from pathlib import Path
 
 from .library import PREVIEW_FILE, Library
+from .trend import Trend, report_trends
 
 #: The body measurements of a row, in display order.
 BODY_KEYS = ("height_m", "arm_span_m", "inseam_m", "chest_girth_m", "waist_girth_m", "hip_girth_m",
@@ -103,6 +104,27 @@ def format_change(key: str, change: float | None) -> str:
     u = unit_of(key)
     text = f"{change * u.change_scale:+.{u.change_digits}f}"
     return text[1:] if float(text) == 0 else text
+
+
+def trend_text(trend: Trend) -> str:
+    """One measurement's trend in words: the fitted change over the captures' span, its
+    interval, the scatter and whether the change is beyond it."""
+    u = unit_of(trend.key)
+    if trend.rate is None:
+        return "no trend: " + ("no value" if trend.count == 0 else "one date")
+    span = trend.span_days
+
+    def over(rate):
+        return format_change(trend.key, rate * span)
+
+    text = f"{over(trend.rate)} {u.change_unit} over {span:.0f} days"
+    if not trend.has_interval:
+        return text + " (two captures: no scatter to judge it by)"
+    pct = f"{trend.confidence * 100:g} %"
+    scatter = format_change(trend.key, trend.scatter).lstrip("+")
+    verdict = "a change beyond the scatter" if trend.distinguishable else "within the scatter"
+    return (f"{text} ({pct}: {over(trend.low)} to {over(trend.high)}; scatter {scatter} {u.change_unit}; "
+            f"{trend.count} captures): {verdict}")
 
 
 def change_direction(key: str, change: float | None) -> int:
@@ -286,6 +308,18 @@ def format_table(report: TimelineReport) -> str:
             continue
         lines.append(f"{_when(r.captured_at):<16}" + "".join(
             cells(k, r.values[k], r.changes[k]) for k in BODY_KEYS))
+    trends = report_trends(report)
+    if any(trends[k].rate is not None for k in BODY_KEYS):
+        lines.append("")
+        lines.append("trends: a straight line through the readable captures, its change from the first "
+                     "to the last, and that change's confidence interval from the scatter about the line")
+        width = max(len(label_of(k)) for k in BODY_KEYS)
+        for k in BODY_KEYS:
+            lines.append(f"{label_of(k):<{width}}  {trend_text(trends[k])}")
+        moving = [label_of(k) for k in report.bone_keys if trends[k].distinguishable]
+        if moving:
+            lines.append(f"{'bones':<{width}}  a change beyond the scatter (all bones tested together): "
+                         f"{', '.join(moving)}")
     bones = report.bone_keys
     shown = report.readable[-TABLE_CAPTURES:]
     if bones and shown:
@@ -535,6 +569,34 @@ def html_page(report: TimelineReport, plot: bool = True) -> str:
             parts.append(f"<td>{e(format_value(key, r.values[key]))}{change}</td>")
         parts.append("</tr>")
     parts.append("</tbody></table></div>")
+    trends = report_trends(report)
+    if any(t.rate is not None for t in trends.values()):
+        pct = f"{next(iter(trends.values())).confidence * 100:g} %"
+        parts.append(f'<h2>Trends</h2><p class="note">A straight line through the readable captures '
+                     f"(least squares): its change from the first capture to the last, and that change's "
+                     f"{pct} confidence interval from the scatter about the line (from three captures). "
+                     f"Bone lengths are tested together and listed only when one changed beyond "
+                     f"the scatter.</p>")
+        parts.append('<div class="table"><table><thead><tr><th class="name">measurement</th>'
+                     "<th>change</th><th>interval</th><th>scatter</th><th>captures</th><th>days</th>"
+                     "<th>verdict</th></tr></thead><tbody>")
+        for key in report.keys:
+            t = trends[key]
+            if t.rate is None or (key.startswith(BONE_PREFIX) and not t.distinguishable):
+                continue
+            u = unit_of(key)
+
+            def over(rate, key=key, span=t.span_days):
+                return e(format_change(key, rate * span))
+
+            interval = f"{over(t.low)} to {over(t.high)}" if t.has_interval else "&ndash;"
+            scatter = e(format_change(key, t.scatter).lstrip("+")) if t.scatter is not None else "&ndash;"
+            verdict = {True: '<span class="change up">beyond the scatter</span>', False: "within the scatter",
+                       None: "two captures: no scatter"}[t.distinguishable]
+            parts.append(f'<tr><td class="name">{e(label_of(key))} ({e(u.change_unit)})</td>'
+                         f"<td>{over(t.rate)}</td><td>{interval}</td><td>{scatter}</td><td>{t.count}</td>"
+                         f"<td>{t.span_days:.0f}</td><td>{verdict}</td></tr>")
+        parts.append("</tbody></table></div>")
     if report.damaged:
         parts.append("<h2>Damaged captures</h2><ul>")
         for r in report.damaged:
