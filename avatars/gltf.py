@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import base64
 import json
-import os
 import struct
 import warnings
 from dataclasses import dataclass
@@ -33,6 +32,7 @@ import numpy as np
 import pygltflib as gl
 
 from motions import Clip, Skeleton, quat
+from motions.atomic import write_bytes
 from motions.skeleton import sanitize_name
 
 from .avatar import Avatar
@@ -219,27 +219,14 @@ def write(path, avatar: Avatar, clips=(), *, binary: bool | None = None) -> Path
     if binary is None:
         binary = path.suffix.lower() != ".gltf"
     if binary:
-        _atomic_write(path, to_glb_bytes(avatar, clips))
+        write_bytes(path, to_glb_bytes(avatar, clips))
         return path
     doc, blob = _build(avatar, tuple(clips))
     bin_path = path.with_suffix(".bin")
     doc.buffers[0].uri = bin_path.name
-    _atomic_write(bin_path, blob)
-    _atomic_write(path, doc.gltf_to_json().encode("utf-8"))
+    write_bytes(bin_path, blob)
+    write_bytes(path, doc.gltf_to_json().encode("utf-8"))
     return path
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _version() -> str:

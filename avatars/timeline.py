@@ -26,10 +26,11 @@ import base64
 import html
 import io
 import math
-import os
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from pathlib import Path
+
+from motions.atomic import write_bytes
 
 from .library import PREVIEW_FILE, Library
 from .trend import Trend, report_trends
@@ -466,19 +467,8 @@ def write_plot(report: TimelineReport, path) -> Path:
     lines. Returns the path."""
     path = Path(path)
     data = plot_png(report)
-    _write_bytes(path, data)
+    write_bytes(path, data)
     return path
-
-
-def _write_bytes(path: Path, data: bytes) -> None:
-    """Write via a temporary file and a rename, so a reader never sees half a file."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 # --------------------------------------------------------------------------- html
@@ -612,5 +602,5 @@ def write_html(report: TimelineReport, path, plot: bool = True) -> Path:
     previous capture (up / down coloured); images are embedded as base64 data URIs, so
     the page can be mailed or moved on its own. Returns the path."""
     path = Path(path)
-    _write_bytes(path, html_page(report, plot=plot).encode("utf-8"))
+    write_bytes(path, html_page(report, plot=plot).encode("utf-8"))
     return path

@@ -44,6 +44,8 @@ from pathlib import Path
 
 import numpy as np
 
+from motions.atomic import atomic_file, write_text
+
 FORMAT = 1
 DEPTH_UNIT = 0.001  # metres per stored depth count
 _MAX_DEPTH = 65.535
@@ -240,20 +242,10 @@ def read_color_png(path, where: str | None = None) -> np.ndarray:
 
 
 def _atomic_save(path: Path, image, **kw) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    image.save(tmp, format="PNG", **kw)
-    os.replace(tmp, path)
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    # Frames are many and the session is re-recordable: no fsync per PNG (the session's
+    # JSON files, written last, are fsynced).
+    with atomic_file(path, fsync=False) as fh:
+        image.save(fh, format="PNG", **kw)
 
 
 def _now() -> str:
@@ -400,8 +392,8 @@ class RecordingWriter:
         else:
             self.info = {"format": FORMAT, "created": created or _now(), "sensor": sensor or {},
                          "settings": settings or {}, "poses": list(poses)}
-            _atomic_write_text(intr_path, json.dumps(intrinsics.to_json(), indent=2) + "\n")
-            _atomic_write_text(session_path, json.dumps(self.info, indent=2) + "\n")
+            write_text(intr_path, json.dumps(intrinsics.to_json(), indent=2) + "\n")
+            write_text(session_path, json.dumps(self.info, indent=2) + "\n")
             self.resumed = False
         self._records = _read_jsonl(self.root / "frames.jsonl", tolerate_torn_tail=True)
         self.completed: dict[str, dict] = {}
@@ -431,7 +423,7 @@ class RecordingWriter:
 
     def _rewrite_index(self) -> None:
         text = "".join(json.dumps(r.to_json()) + "\n" for r in self._records)
-        _atomic_write_text(self.root / "frames.jsonl", text)
+        write_text(self.root / "frames.jsonl", text)
 
     def frame_count(self, label: str) -> int:
         return sum(1 for r in self._records if r.pose == label)
@@ -495,7 +487,7 @@ class RecordingWriter:
         self._file.flush()
         os.fsync(self._file.fileno())
         marker = {"pose": label, "frames": self._count, "finished": _now(), **extra}
-        _atomic_write_text(self.root / "poses" / f"{label}.json", json.dumps(marker, indent=2) + "\n")
+        write_text(self.root / "poses" / f"{label}.json", json.dumps(marker, indent=2) + "\n")
         self.completed[label] = marker
         self._current = None
         return marker

@@ -45,7 +45,6 @@ rigid best-fit (point-to-plane ICP), the figure the tests and the benchmark repo
 from __future__ import annotations
 
 import math
-import os
 import sys
 import time
 from dataclasses import dataclass, replace
@@ -57,6 +56,7 @@ from scipy.sparse.linalg import splu
 from scipy.spatial import cKDTree
 
 from avatars.mesh import vertex_normals
+from motions.atomic import write_bytes
 
 from .scan import RangeScan, apparent_contour
 
@@ -236,20 +236,7 @@ class SurfaceResult:
     def write_ply(self, path) -> Path:
         """Write a binary PLY with vertex colours (and normals), atomically (temporary
         name in the same folder, then rename)."""
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            data = self.to_trimesh().export(file_type="ply", encoding="binary")
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
-        return path
+        return write_bytes(path, self.to_trimesh().export(file_type="ply", encoding="binary"))
 
 
 # --------------------------------------------------------------------------- views

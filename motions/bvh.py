@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from . import quat
+from .atomic import write_text
 from .clip import Clip
 from .skeleton import Skeleton
 
@@ -701,7 +702,4 @@ def write(path, data, precision: int = 6, **from_clip_args) -> Path:
     written to a temporary file and renamed into place."""
     path = Path(os.fspath(path))
     text = dumps(data, precision=precision, **from_clip_args)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8", newline="\n")
-    os.replace(tmp, path)
-    return path
+    return write_text(path, text)

@@ -51,6 +51,7 @@ from pathlib import Path
 import numpy as np
 
 from . import quat
+from .atomic import atomic_file
 from .clip import Clip
 from .humanoid import canonical_skeleton
 from .skeleton import Skeleton
@@ -285,13 +286,10 @@ def _convert(name: str, source: Path, target: Skeleton) -> Clip:
 
 
 def _save(path: Path, clip: Clip, key: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
+    with atomic_file(path, fsync=False) as fh:          # a cache: cheap to redo
         np.savez(fh, key=np.array(key), name=np.array(clip.name), fps=np.array(clip.fps),
                  rotations=clip.rotations, root_translation=clip.root_translation,
                  contacts=(clip.contacts if clip.contacts is not None else np.zeros((0, 2), bool)))
-    os.replace(tmp, path)
 
 
 def _load(path: Path, key: str, target: Skeleton) -> Clip | None:

@@ -9,12 +9,12 @@ place: a crash never leaves half a clip.
 from __future__ import annotations
 
 import json
-import os
 import re
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_file
 from .clip import Clip
 from .skeleton import Skeleton
 
@@ -56,21 +56,11 @@ class MotionStore:
         path = self.path(name)
         if path.exists() and not overwrite:
             raise MotionStoreError(f"motion {name!r} already exists in {self.root}")
-        self.root.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, skeleton=np.array(json.dumps(clip.skeleton.to_json())),
-                         name=np.array(clip.name), fps=np.array(clip.fps),
-                         rotations=clip.rotations, root_translation=clip.root_translation,
-                         contacts=(clip.contacts if clip.contacts is not None
-                                   else np.zeros((0, 2), bool)))
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        with atomic_file(path) as fh:
+            np.savez(fh, skeleton=np.array(json.dumps(clip.skeleton.to_json())),
+                     name=np.array(clip.name), fps=np.array(clip.fps),
+                     rotations=clip.rotations, root_translation=clip.root_translation,
+                     contacts=(clip.contacts if clip.contacts is not None else np.zeros((0, 2), bool)))
         return path
 
     def load(self, name: str) -> Clip:

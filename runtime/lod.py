@@ -18,8 +18,6 @@ pixels; instances pick their level from their own projected size each frame.
 from __future__ import annotations
 
 import hashlib
-import os
-import tempfile
 import time
 import warnings
 from dataclasses import dataclass
@@ -28,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from avatars import SkinnedMesh, normalize_weights
+from motions.atomic import atomic_file
 
 #: Bump when the decimation or the file layout changes (invalidates caches).
 LOD_FORMAT = 4
@@ -194,15 +193,8 @@ def _save(path: Path, mesh: SkinnedMesh, error: float) -> None:
         arrays["colors"] = mesh.colors
     if mesh.uv is not None:
         arrays["uv"] = mesh.uv
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez(fh, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, fsync=False) as fh:          # a cache: cheap to redo
+        np.savez(fh, **arrays)
 
 
 def _load(path: Path, like: SkinnedMesh) -> tuple[SkinnedMesh, float]:

@@ -25,8 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import tempfile
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +33,7 @@ import numpy as np
 
 from avatars import Avatar, SkinnedMesh
 from motions import Clip, humanoid_map, quat
+from motions.atomic import atomic_file
 from motions.defaults import default_clips
 
 from .animation import AnimationSettings, LocomotionClips
@@ -199,7 +198,6 @@ class RetargetCache:
 
     @staticmethod
     def _save(path: Path, clips: dict) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {}
         for k, c in clips.items():
             arrays[f"{k}.rot"] = c.rotations
@@ -207,14 +205,8 @@ class RetargetCache:
             arrays[f"{k}.fps"] = np.float64(c.fps)
             if c.contacts is not None:
                 arrays[f"{k}.contacts"] = c.contacts
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez(fh, names=np.array(list(clips)), **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        with atomic_file(path, fsync=False) as fh:      # a cache: cheap to redo
+            np.savez(fh, names=np.array(list(clips)), **arrays)
 
     @staticmethod
     def _load(path: Path, avatar: Avatar, clips: dict) -> dict | None:
