@@ -56,7 +56,37 @@ def run(session: Path, library: Path, settings: BuildSettings, label: str) -> di
     print(f"  mesh {m['vertex_count']} vertices, watertight {m['watertight']}, height {m['height_m']:.4f} m, "
           f"rig confidence {result.quality['rig']['confidence']:.2f}, "
           f"rigid residual {1000 * (rec.get('rigid_residual_m') or float('nan')):.2f} mm")
-    return {"wall_s": wall, "stages": result.stages, "height": m["height_m"]}
+    return {"wall_s": wall, "stages": result.stages, "height": m["height_m"], "measurements": m}
+
+
+#: The tape-measure figures compared with the simulated body's.
+TAPE = ("height_m", "arm_span_m", "inseam_m", "chest_girth_m", "waist_girth_m", "hip_girth_m")
+
+
+def tape_accuracy(subject: str, measured: dict) -> None:
+    """The built capture's measurements against the same measurements of the simulated
+    body (its mesh rigged by the same rigger), in mm."""
+    import warnings
+
+    from avatars.measurements import measure
+    from capture.rigging import rig_mesh
+    from capture.subjects import subject_from_name
+
+    try:
+        body = subject_from_name(subject)
+    except ValueError:
+        print(f"\n(no simulated body for {subject!r}: no tape-measure comparison)")
+        return
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        truth = measure(rig_mesh(body.vertices, body.faces)[0])
+    print("\ntape measure, built capture vs the simulated body (same rigger, same measurement):")
+    for k in TAPE:
+        a, t = measured.get(k), truth.get(k)
+        if a is None or t is None:
+            print(f"  {k:<15} measured {a}, body {t}")
+            continue
+        print(f"  {k:<15} {a:.4f} m vs {t:.4f} m: {1000 * (a - t):+6.1f} mm")
 
 
 def main(argv=None) -> int:
@@ -79,6 +109,7 @@ def main(argv=None) -> int:
                          progress=False)
     base = replace(base, reconstruct=replace(base.reconstruct, progress=False))
     det = run(session, args.library, base, "build (deterministic: single-thread Poisson)")
+    tape_accuracy(args.subject, det["measurements"])
     if args.threaded:
         thr = run(session, args.library, replace(base, deterministic=False),
                   "build (multi-threaded Poisson, baseline)")
