@@ -8,24 +8,31 @@ outward normals, colours with a reliability weight, the camera they were seen fr
    on the floor (y = 0) nobody sees the soles: points near the floor give each foot's
    footprint and a flat sole of points at y = 0 facing down closes it (``sole``).
 2. **Poisson** surface reconstruction (Open3D ``create_from_point_cloud_poisson``, octree
-   depth 9 by default), then **density trimming**: vertices whose Poisson density is in
-   the lowest ``trim_quantile`` *and* that lie farther than ``trim_distance`` from every
-   input point are the surface Poisson invented where there was no data (bulges); they
-   go, and the holes they leave are closed again with flat fans (trimesh). **Free-space
-   carving**: nobody sees the inner thighs or the gap between legs that nearly touch,
-   and Poisson spans such gaps with a web (3-5 cm from the true surface; on the
-   MakeHuman body it was the 95th-percentile error). Every view also saw where the body
-   is *not* (outside its silhouette, in front of its depth): a coarse Poisson
-   (``carve_cell``) finds the invented surface (farther than ``trim_distance`` from the
-   data) that some view saw as free space, those points are moved onto that view's
-   silhouette cone as oriented "visual hull" points, and the final Poisson, given them
-   too, closes each limb along its silhouette (:func:`_hull_points`, ``carve_rounds``
-   times). Invented vertices still in free space after it go as the trimmed ones do
-   (``carve``, :class:`FreeSpace`). Vertices below
-   the floor are moved up onto it (the crop keeps the surface closed). Poisson's marching
-   cubes makes a few non-manifold edges where two sheets nearly touch (a hand at the
-   hip): the faces around them go too, every hole left is closed the same way, and only
-   the largest connected component is kept.
+   depth 9 by default). Optional **density trimming** (off by default): vertices whose
+   Poisson density is in the lowest ``trim_quantile`` *and* that lie farther than
+   ``trim_distance`` from every input point go, and the holes they leave are closed with
+   flat fans. Low density marks surface nobody saw, not surface that is wrong: on a
+   person that is the top of the head and the flanks at the waist that the hanging arms
+   hide from the profile views, where Poisson's smooth surface is right to a few
+   millimetres and a flat fan across a 25 cm hole is not (full configuration, the
+   parametric human: height -16.4 mm and waist girth +21.6 mm with trimming, -1.5 and
+   +2.4 mm without; surface error 2.26 / 6.97 -> 1.96 / 5.84 mm mean / p95). Surface
+   that some view *saw as empty* is what goes: **free-space carving**. Nobody sees the
+   inner thighs or the gap between legs that nearly touch, and Poisson spans such gaps
+   with a web (3-5 cm from the true surface; on the MakeHuman body it was the
+   95th-percentile error). Every view also saw where the body is *not* (outside its
+   silhouette, in front of its depth): a coarse Poisson (``carve_cell``) finds the
+   invented surface (farther than ``trim_distance`` from the data) that some view saw as
+   free space, those points are moved onto that view's silhouette cone as oriented
+   "visual hull" points, and the final Poisson, given them too, closes each limb along
+   its silhouette (:func:`_hull_points`, ``carve_rounds`` times: each round lifts the
+   web between the thighs by about a centimetre; the parametric human's inseam is
+   -28 / -21 / -13 mm off after 2 / 3 / 4 rounds). Invented vertices still in free space
+   after it go, and their holes are closed with flat fans (``carve``,
+   :class:`FreeSpace`). Vertices below the floor are moved up onto it (the crop keeps
+   the surface closed). Poisson's marching cubes makes a few non-manifold edges where
+   two sheets nearly touch (a hand at the hip): the faces around them go too, every
+   hole left is closed the same way, and only the largest connected component is kept.
 3. **Watertightness** is checked by counting edges (every edge in exactly two faces, in
    opposite directions) and reported with the Euler characteristic.
 4. **Colour**: each view's colour is first eroded at its silhouette and depth edges (the
@@ -78,9 +85,11 @@ class SurfaceSettings:
     poisson_depth: a fixed octree depth instead (with ``poisson_scale``), or None.
     poisson_scale: the octree's cube is at least this times the points' bounding box (1.1).
     poisson_linear_fit: Poisson's linear interpolation of the iso-value.
-    trim_quantile, trim_distance: density trimming (see the module doc): candidates are
-        the vertices in the lowest ``trim_quantile`` of density (2 %), removed only when
-        farther than ``trim_distance`` (1 cm) from every input point.
+    trim_quantile: density trimming (see the module doc; 0, off): candidates are the
+        vertices in the lowest ``trim_quantile`` of density, removed only when farther
+        than ``trim_distance`` from every input point (a stray blob far from the body).
+    trim_distance: surface farther than this (1 cm) from every input point is what
+        Poisson invented; only such surface is trimmed or carved.
     floor_y: the floor's height in the world (0: ground removal levelled it there).
     sole: add a flat sole at the floor under each foot; sole_height: points at most this
         far above the floor outline the feet (3 cm); sole_spacing: grid of the sole points.
@@ -102,8 +111,9 @@ class SurfaceSettings:
         into its camera by the view's first transform (the root part's). carve_cell:
         the Poisson cell size (8 mm) of the coarse surface that finds where Poisson
         would invent surface in free space (:func:`_hull_points`); carve_rounds: how
-        many times (2) it is rebuilt with the hull points found so far (one round
-        leaves about a third of the webbing between the legs).
+        many times (3) it is rebuilt with the hull points found so far (one round
+        leaves about a third of the webbing between the legs; each costs a coarse
+        Poisson, about 1 s at full resolution).
     min_points: fewer merged points than this is an error.
     threads: Poisson threads (-1: all cores).
     progress: print stage progress (tqdm) on stderr.
@@ -130,7 +140,8 @@ class SurfaceSettings:
     carve_min_height: float = 0.05
     carve_neighbour: float = 0.1
     carve_cell: float = 0.008
-    carve_rounds: int = 2
+    carve_rounds: int = 3
+    trim_fill: str = "fair"
     min_points: int = 1000
     threads: int = -1
     progress: bool = True
@@ -153,8 +164,10 @@ class SurfaceSettings:
     @classmethod
     def fast(cls, **kw) -> SurfaceSettings:
         """A reduced configuration for tests: 7 mm cells (about octree depth 8 for a
-        person), 4 mm points, 12 mm cells for the carving's coarse surface, no progress."""
-        base = {"cell_size": 0.007, "point_spacing": 0.004, "carve_cell": 0.012, "progress": False}
+        person), 4 mm points, 12 mm cells and two rounds for the carving's coarse
+        surface, no progress."""
+        base = {"cell_size": 0.007, "point_spacing": 0.004, "carve_cell": 0.012, "carve_rounds": 2,
+                "progress": False}
         return cls(**(base | kw))
 
     def to_json(self) -> dict:
@@ -324,6 +337,22 @@ def _in_view(v: np.ndarray, view: ViewPoints, s: SurfaceSettings):
     return fwd, c, inside, np.where(inside, row, 0), np.where(inside, col, 0)
 
 
+def _visible_somewhere(v: np.ndarray, views: list[ViewPoints], s: SurfaceSettings) -> np.ndarray:
+    """(V,) bool: the points some view (one that carries free space) could have seen:
+    inside its image and not hidden behind the surface it saw there (at most
+    ``carve_depth`` behind it, or outside its silhouette). Surface no view could see is
+    surface nothing bounds."""
+    seen = np.zeros(len(v), bool)
+    for view in views:
+        fs = view.free_space
+        if fs is None or not len(view.points) or not len(v):
+            continue
+        _, c, inside, row, col = _in_view(v, view, s)
+        d = fs.depth[row, col]
+        seen |= inside & ((d <= 0) | (c[:, 2] <= d + s.carve_depth))
+    return seen
+
+
 def free_space_vertices(v: np.ndarray, views: list[ViewPoints], s: SurfaceSettings,
                         hull: bool = False):
     """(V,) bool: the points ``v`` (V, 3) some view saw as empty space: taken into that
@@ -410,6 +439,51 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray, clamp: float = 
                              shape=(n, n))
     deg = np.asarray(wmat.sum(axis=1)).ravel()
     return (sparse.diags(deg) - wmat).tocsr()
+
+
+def _regions_below(f: np.ndarray, mask: np.ndarray, low: np.ndarray) -> np.ndarray:
+    """(V,) bool: the vertices of ``mask`` in an edge-connected region of ``mask`` that
+    has a vertex in ``low``."""
+    n = len(mask)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    e = e[mask[e[:, 0]] & mask[e[:, 1]]]
+    g = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    from scipy.sparse.csgraph import connected_components
+
+    _, lab = connected_components(g, directed=False)
+    hit = np.zeros(lab.max() + 1, bool)
+    hit[lab[mask & low]] = True
+    return mask & hit[lab]
+
+
+def fair_positions(vertices: np.ndarray, faces: np.ndarray, free: np.ndarray) -> np.ndarray:
+    """``vertices`` (V, 3) with the ``free`` ones (V,) bool moved to the smoothest
+    surface through the rest: minimum thin-plate energy ``|L x|^2`` with the graph
+    (umbrella) Laplacian ``L``, the other vertices fixed, one sparse solve (Kobbelt's
+    fairing). A free region continues the curvature of the surface around it (a dome
+    over an unseen head top, a cylinder's side over an unseen flank), where deleting it
+    and closing the hole with a flat fan would cut a chord through the body."""
+    v = np.asarray(vertices, np.float64)
+    free = np.asarray(free, bool)
+    if not free.any():
+        return v.copy()
+    n = len(v)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    adj = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
+    adj = ((adj + adj.T) > 0).astype(np.float64)
+    deg = np.asarray(adj.sum(axis=1)).ravel()
+    lap = (sparse.diags(np.maximum(deg, 1.0)) - adj).tocsr()
+    # Rows of L that touch a free vertex: the energy of those umbrellas.
+    touched = np.flatnonzero((abs(lap) @ free.astype(np.float64)) > 0)
+    lt = lap[touched]
+    unk, kn = np.flatnonzero(free), np.flatnonzero(~free)
+    a_u, a_k = lt[:, unk], lt[:, kn]
+    # A tiny screening term keeps a free island that touches no fixed vertex well-posed.
+    system = (a_u.T @ a_u + sparse.identity(len(unk)) * 1e-9).tocsc()
+    rhs = -(a_u.T @ (a_k @ v[kn]))
+    out = v.copy()
+    out[unk] = splu(system).solve(np.ascontiguousarray(rhs))
+    return out
 
 
 def harmonic_fill(vertices: np.ndarray, faces: np.ndarray, values: np.ndarray, known: np.ndarray,
@@ -593,6 +667,19 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
             if len(cand):
                 drop[cand[_far_from(data, v[cand], s.trim_distance)]] = True
                 trimmed = int(drop.sum())
+            if s.trim_fill != "fan" and trimmed:
+                # Invented surface under the floor (a blob below the feet, where the
+                # floor hides everything) goes; surface no view could have seen (outside
+                # every image or behind what each view saw) is faired; the rest, which
+                # some view would have seen and did not see as empty, is kept as Poisson
+                # made it.
+                under = _regions_below(f, drop, v[:, 1] < s.floor_y - s.trim_distance)
+                if s.trim_fill == "fair":
+                    unseen = drop & ~under
+                    if carving:
+                        unseen[unseen] = ~_visible_somewhere(v[unseen], views, s)
+                    v = fair_positions(v, f, unseen)
+                drop &= under
         carved = 0
         if carving:
             free = _far_from(data, v, s.trim_distance) & ~drop

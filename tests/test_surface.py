@@ -132,10 +132,13 @@ def test_mesh_of_four_views_is_watertight_and_accurate(column, column_mesh):
     assert d.mean() < 0.0015 and np.quantile(d, 0.95) < 0.004
     side = m.vertices[(m.vertices[:, 1] > 0.1) & (m.vertices[:, 1] < HEIGHT - 0.1)]
     assert abs(np.median(np.hypot(side[:, 0], side[:, 2])) - RADIUS) < 0.001
-    # Nothing below the floor; the sole closes at the floor; Poisson closes the unseen top.
+    # Nothing below the floor; the sole closes at the floor; Poisson closes the unseen top
+    # with a dome (no view can see above the rim, so nothing bounds it: on people the
+    # never-seen head top is round and Poisson's dome gets the height right, see
+    # test_reconstruct), only its part that no view could see is faired (trim_fill).
     assert m.vertices[:, 1].min() >= 0.0 and m.stats["sole_points"] > 100
     assert np.count_nonzero(m.vertices[:, 1] < 0.002) > 50
-    assert HEIGHT - 0.06 < m.vertices[:, 1].max() < HEIGHT + 0.03
+    assert HEIGHT - 0.06 < m.vertices[:, 1].max() < HEIGHT + 0.08
 
 
 def test_vertex_colours_blend_views_and_fill_the_unseen_top(column_mesh):
@@ -172,6 +175,25 @@ def test_colour_is_eroded_at_silhouettes_and_weighted_by_viewing_angle(column):
     # Grazing surface near the rim weighs less than the frontal centre.
     mid = w[np.argmin(np.abs(cols - (cols.min() + 12)))]
     assert 0 < mid < 0.7 * centre
+
+
+def test_fairing_restores_a_balloon_where_a_fan_cuts_a_chord():
+    """Thin-plate fairing of a region nobody saw continues the surface around it; the
+    old deletion with a flat fan closed the hole with a chord through the body."""
+    from capture.surface import _fill_holes, fair_positions
+
+    sphere = trimesh.creation.icosphere(5, radius=0.1)
+    v, f = sphere.vertices.copy(), sphere.faces.astype(np.int64)
+    cap = v[:, 1] > 0.06                              # a 53-degree cap around the pole
+    ballooned = v.copy()
+    ballooned[cap] *= 1.3                              # Poisson's balloon: 3 cm out at the pole
+    faired = fair_positions(ballooned, f, cap)
+    fair_err = np.abs(np.linalg.norm(faired[cap], axis=1) - 0.1).max()
+    kept = f[~cap[f].any(axis=1)]
+    fv, ff, _ = _fill_holes(ballooned, kept)
+    fan_err = np.abs(np.linalg.norm(fv[-1]) - 0.1)     # the fan's centre, on the hole's plane
+    assert np.array_equal(faired[~cap], ballooned[~cap])
+    assert fair_err < 0.006 and fan_err > 0.03, (fair_err, fan_err)
 
 
 def test_trimming_keeps_the_surface_closed(column):
