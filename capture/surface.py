@@ -8,15 +8,22 @@ outward normals, colours with a reliability weight, the camera they were seen fr
    on the floor (y = 0) nobody sees the soles: points near the floor give each foot's
    footprint and a flat sole of points at y = 0 facing down closes it (``sole``).
 2. **Poisson** surface reconstruction (Open3D ``create_from_point_cloud_poisson``, octree
-   depth 9 by default). Optional **density trimming** (off by default): vertices whose
-   Poisson density is in the lowest ``trim_quantile`` *and* that lie farther than
-   ``trim_distance`` from every input point go, and the holes they leave are closed with
-   flat fans. Low density marks surface nobody saw, not surface that is wrong: on a
-   person that is the top of the head and the flanks at the waist that the hanging arms
-   hide from the profile views, where Poisson's smooth surface is right to a few
-   millimetres and a flat fan across a 25 cm hole is not (full configuration, the
-   parametric human: height -16.4 mm and waist girth +21.6 mm with trimming, -1.5 and
-   +2.4 mm without; surface error 2.26 / 6.97 -> 1.96 / 5.84 mm mean / p95). Surface
+   depth 9 by default), then **density trimming** of what Poisson invented: the
+   vertices whose Poisson density is in the lowest ``trim_quantile`` *and* that lie
+   farther than ``trim_distance`` from every input point. Low density marks surface
+   nobody saw, not surface that is wrong, so what happens to it depends on whether a
+   view *could* have seen it (``trim_fill="fair"``): a region joined to surface under
+   the floor (a blob below the feet) goes; vertices no view could have seen (outside
+   every image, or hidden behind what each view saw there) are faired, moved to the
+   thin-plate surface through the rest (:func:`fair_positions`: Poisson's balloon over
+   an unseen flat top becomes a dome); the rest, surface some view would have seen and
+   did not see as empty, stays as Poisson made it. On a person that is the top of the
+   head and the flanks at the waist that the hanging arms hide from the profile views,
+   where Poisson's smooth surface is right to a few millimetres. Deleting all of it and
+   closing the holes with flat fans (``trim_fill="fan"``, the earlier behaviour) cut
+   chords through the body (full configuration, the parametric human: height -16.4 mm
+   and waist girth +21.6 mm with fans, -1.5 and +2.4 mm now; surface error 2.26 / 6.97
+   -> 2.00 / 6.06 mm mean / p95). Surface
    that some view *saw as empty* is what goes: **free-space carving**. Nobody sees the
    inner thighs or the gap between legs that nearly touch, and Poisson spans such gaps
    with a web (3-5 cm from the true surface; on the MakeHuman body it was the
@@ -85,9 +92,12 @@ class SurfaceSettings:
     poisson_depth: a fixed octree depth instead (with ``poisson_scale``), or None.
     poisson_scale: the octree's cube is at least this times the points' bounding box (1.1).
     poisson_linear_fit: Poisson's linear interpolation of the iso-value.
-    trim_quantile: density trimming (see the module doc; 0, off): candidates are the
-        vertices in the lowest ``trim_quantile`` of density, removed only when farther
-        than ``trim_distance`` from every input point (a stray blob far from the body).
+    trim_quantile, trim_fill: density trimming (see the module doc): candidates are the
+        vertices in the lowest ``trim_quantile`` of density (2 %, 0 for none) that lie
+        farther than ``trim_distance`` from every input point; ``"fair"`` (default)
+        drops those joined to surface under the floor, fairs those no view could have
+        seen and keeps the rest, ``"keep"`` drops only those under the floor, ``"fan"``
+        deletes them all and closes the holes with flat fans.
     trim_distance: surface farther than this (1 cm) from every input point is what
         Poisson invented; only such surface is trimmed or carved.
     floor_y: the floor's height in the world (0: ground removal levelled it there).
@@ -158,6 +168,8 @@ class SurfaceSettings:
             raise SurfaceError(f"surface settings: poisson_depth {self.poisson_depth} outside 5..12")
         if not 0 <= self.trim_quantile < 0.5:
             raise SurfaceError(f"surface settings: trim_quantile {self.trim_quantile} outside [0, 0.5)")
+        if self.trim_fill not in ("fair", "keep", "fan"):
+            raise SurfaceError(f"surface settings: trim_fill {self.trim_fill!r} is not fair, keep or fan")
         if self.poisson_scale < 1.0:
             raise SurfaceError(f"surface settings: poisson_scale {self.poisson_scale} must be >= 1")
 
