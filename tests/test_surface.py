@@ -235,3 +235,5 @@ def test_bad_inputs():
         build_mesh([few], SurfaceSettings(progress=False))
     with pytest.raises(SurfaceError, match="poisson_depth 14 outside 5..12"):
         SurfaceSettings(poisson_depth=14)
+    with pytest.raises(SurfaceError, match="trim_fill 'smooth' is not fair, keep or fan"):
+        SurfaceSettings(trim_fill="smooth")
