@@ -136,7 +136,9 @@ def main(argv=None) -> int:
     s = report.surface
     print(f"surface: Poisson depth {s['poisson_depth']} (scale {s['poisson_scale']}), "
           f"{s['merged_points']:,} points -> {s['poisson_vertices']:,} vertices; "
-          f"{s.get('hull_points', 0):,} visual-hull points, trimmed {s['trimmed_vertices']}, "
+          f"{s.get('hull_points', 0):,} visual-hull points, low-density invented {s['trimmed_vertices']} "
+          f"({s.get('trim_faired_vertices', 0)} faired, {s.get('trim_dropped_vertices', 0)} under the floor "
+          f"dropped, the rest kept), "
           f"carved {s.get('carved_vertices', 0)}, "
           f"{s['filled_vertices']:,} vertices coloured by harmonic fill; "
           + ", ".join(f"{k} {v:.2f} s" for k, v in s["timings_s"].items()))

@@ -671,7 +671,7 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
         poisson_vertices = len(v)
         st.done("poisson")
         # Density trimming: low density AND far from the data.
-        trimmed = 0
+        trimmed = faired = trim_dropped = 0
         filled = 0
         drop = np.zeros(len(v), bool)
         if s.trim_quantile > 0:
@@ -691,7 +691,9 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
                     if carving:
                         unseen[unseen] = ~_visible_somewhere(v[unseen], views, s)
                     v = fair_positions(v, f, unseen)
+                    faired = int(unseen.sum())
                 drop &= under
+            trim_dropped = int(drop.sum())
         carved = 0
         if carving:
             free = _far_from(data, v, s.trim_distance) & ~drop
@@ -725,6 +727,7 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
              "merged_points": int(len(merged) - n_sole - n_hull), "sole_points": int(n_sole),
              "hull_points": int(n_hull),
              "poisson_vertices": int(poisson_vertices), "trimmed_vertices": trimmed,
+             "trim_faired_vertices": faired, "trim_dropped_vertices": trim_dropped,
              "carved_vertices": carved, "nonmanifold_faces_removed": repaired, "hole_edges_filled": filled,
              "vertices_below_floor": int(below.sum()), "vertices": int(len(v)), "faces": int(len(f)),
              **topo, **stats_c}
