@@ -109,7 +109,7 @@ def report_trends(report, confidence: float = 0.95) -> dict:
     ``1 - (1 - confidence) / bones``: the chance that *any* unchanged bone is called
     changed stays at most ``1 - confidence``.
     """
-    bones = [k for k in report.keys if k.startswith("bone_lengths_m.")]
+    bones = set(report.bone_keys)
     family = 1.0 - (1.0 - confidence) / max(len(bones), 1)
 
     def level(k):

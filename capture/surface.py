@@ -453,16 +453,22 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray, clamp: float = 
     return (sparse.diags(deg) - wmat).tocsr()
 
 
+def _vertex_components(f: np.ndarray, n: int, keep: np.ndarray | None = None) -> np.ndarray:
+    """(n,) component label of each vertex over the mesh edges (only edges between two
+    ``keep`` vertices when given)."""
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    if keep is not None:
+        e = e[keep[e[:, 0]] & keep[e[:, 1]]]
+    g = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    return connected_components(g, directed=False)[1]
+
+
 def _regions_below(f: np.ndarray, mask: np.ndarray, low: np.ndarray) -> np.ndarray:
     """(V,) bool: the vertices of ``mask`` in an edge-connected region of ``mask`` that
     has a vertex in ``low``."""
-    n = len(mask)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    e = e[mask[e[:, 0]] & mask[e[:, 1]]]
-    g = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    from scipy.sparse.csgraph import connected_components
-
-    _, lab = connected_components(g, directed=False)
+    lab = _vertex_components(f, len(mask), mask)
     hit = np.zeros(lab.max() + 1, bool)
     hit[lab[mask & low]] = True
     return mask & hit[lab]
@@ -738,11 +744,7 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
 def _largest_component(v: np.ndarray, f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The largest edge-connected component (by faces), unreferenced vertices dropped."""
     n = len(v)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
-    g = sparse.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    from scipy.sparse.csgraph import connected_components
-
-    _, lab = connected_components(g, directed=False)
+    lab = _vertex_components(f, n)
     face_lab = lab[f[:, 0]]
     best = np.argmax(np.bincount(face_lab))
     f = f[face_lab == best]

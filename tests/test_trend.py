@@ -120,7 +120,7 @@ def test_bones_are_tested_together():
     for _ in range(400):
         rows = [SimpleNamespace(captured_at=T0 + timedelta(days=30 * i),
                                 values={k: 0.3 + rng.normal(0, 3 * MM) for k in keys}) for i in range(5)]
-        trends = report_trends(SimpleNamespace(keys=keys, readable=rows))
+        trends = report_trends(SimpleNamespace(keys=keys, bone_keys=keys[1:], readable=rows))
         flagged.append(any(trends[k].distinguishable for k in keys[1:]))
         days = np.arange(5) * 30.0
         flagged_alone.append(any(fit_trend(days, [r.values[k] for r in rows]).distinguishable for k in keys[1:]))
