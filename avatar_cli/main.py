@@ -312,9 +312,10 @@ def cmd_rig(args) -> int:
 
     from avatars import gltf
     from capture.rigging import RigSettings, rig_mesh
+    from capture.rigging.orientation import UNIT_NAMES
 
     base = RigSettings()
-    settings = replace(base, up=args.up, front=args.front,
+    settings = replace(base, up=args.up, front=args.front, units=args.units,
                        weights=replace(base.weights, method=args.weights),
                        voxels=replace(base.voxels, voxel_size=args.voxel) if args.voxel else base.voxels)
 
@@ -330,6 +331,12 @@ def cmd_rig(args) -> int:
 
         write_preview(avatar, args.preview)
     total = report.timings.get("total", sum(report.timings.values()))
+    height = float(avatar.mesh.vertices[:, 1].max() - avatar.mesh.vertices[:, 1].min())
+    read = [f"up {report.up}, facing {report.front}"]
+    if report.units != "m":
+        read.append(f"in {UNIT_NAMES[report.units]} (x{report.scale:g})")
+    print(f"read {args.mesh} as {', '.join(read)}: {height:.3f} m tall",
+          file=sys.stderr)
     print(f"rigged {args.mesh}: {avatar.mesh.vertex_count} vertices, {avatar.skeleton.joint_count} "
           f"joints, confidence {report.confidence:.2f}, {total:.2f} s -> {args.out}")
     return 0
@@ -492,8 +499,13 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("rig", help="rig a humanoid mesh (skeleton + skinning weights) into a GLB")
     s.add_argument("mesh", help=".ply, .obj or .glb (a rigged GLB is re-rigged from its mesh)")
     s.add_argument("-o", "--out", required=True)
-    s.add_argument("--up", default="y", choices=("y", "-y", "z", "-z", "x", "-x"))
-    s.add_argument("--front", default="z", choices=("z", "-z", "x", "-x", "y", "-y"))
+    s.add_argument("--up", default="y", choices=("y", "-y", "z", "-z", "x", "-x", "auto"),
+                   help="the mesh's up axis, or auto: the axis with the feet at its bottom (default y)")
+    s.add_argument("--front", default="z", choices=("z", "-z", "x", "-x", "y", "-y", "auto"),
+                   help="the way the character faces, or auto: the way its toes point (default z)")
+    s.add_argument("--units", default="auto", choices=("auto", "m", "dm", "cm", "mm", "in"),
+                   help="the mesh's length unit; auto: metres unless the height says otherwise "
+                        "(the GLB is in metres)")
     s.add_argument("--weights", default="heat", choices=("heat", "geodesic"))
     s.add_argument("--voxel", type=float, help="voxel size in metres (default: 192 cells along the height)")
     s.add_argument("--report", help="write a JSON report (joints, timings, memory, confidence)")

@@ -194,10 +194,10 @@ def test_mesh_files_report_and_progress(tmp_path):
         m.export(path)
         av, rep = rig_mesh(path, progress=lambda stage, s: stages.append(stage))
         assert av.mesh.vertex_count > 0 and rep.confidence >= 0.5
-    assert stages[:5] == ["load", "voxelize", "skeleton", "weights", "assemble"]
+    assert stages[:6] == ["load", "orient", "voxelize", "skeleton", "weights", "assemble"]
     data = json.loads(json.dumps(rep.to_json()))
     assert set(data["joints"]) == set(NAMES)
-    assert {"voxelize", "skeleton", "weights", "total"} <= set(data["timings"])
+    assert {"orient", "voxelize", "skeleton", "weights", "total"} <= set(data["timings"])
     assert data["peak_rss_mb"] > 0 and 0 <= data["confidence"] <= 1
     # A rigged GLB is re-rigged from its mesh alone.
     glb = gltf.write(tmp_path / "rigged.glb", av)

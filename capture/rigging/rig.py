@@ -4,8 +4,10 @@
 guided skeleton fit, skinning weights) and returns the avatar with a
 :class:`RigReport` (joint positions, per-stage wall times, peak memory, the fit's
 confidence). The avatar is in the project's frame (+Y up, facing +Z, its left on
-+X): a mesh with another up or front axis is rotated into it (``RigSettings.up`` /
-``front``; the rotation is in the report), nothing is translated. Its skeleton has
++X) and in metres: a mesh with another up or front axis is rotated into it
+(``RigSettings.up`` / ``front``, given or read from its feet) and a mesh in other
+units scaled (``RigSettings.units``); the rotation and scale are in the report,
+nothing is translated. Its skeleton has
 the canonical humanoid topology (``motions.humanoid.CANONICAL_BONES``: the same
 names and parents for every capture of every subject) with identity rest rotations
 and joint offsets from the fitted positions, so the rest pose is the mesh's own pose
@@ -25,21 +27,10 @@ import numpy as np
 from avatars import Avatar, SkinnedMesh
 from motions.humanoid import CANONICAL_BONES
 
+from .orientation import UNIT_NAMES, Orientation, axis_vector, resolve_orientation, resolve_units
 from .skeleton_fit import NAMES, PARENTS, FitSettings, RigError, SkeletonFit, fit_skeleton
 from .voxels import VoxelGrid, VoxelSettings, voxelize
 from .weights import WeightSettings, compute_weights, skeleton_bones
-
-_AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
-
-
-def axis_vector(name: str) -> np.ndarray:
-    """'x', '-x', 'y', '-y', 'z', '-z' -> unit vector."""
-    key = name.strip().lower()
-    sign = -1.0 if key.startswith("-") else 1.0
-    key = key.lstrip("+-")
-    if key not in _AXES:
-        raise RigError(f"axis {name!r}: expected one of x, -x, y, -y, z, -z")
-    return sign * np.array(_AXES[key])
 
 
 def frame_rotation(up: str = "y", front: str = "z") -> np.ndarray:
@@ -57,13 +48,19 @@ class RigSettings:
     """Settings of :func:`rig_mesh`; every stage's own settings are nested.
 
     up, front: the mesh's up axis and the direction the character faces
-        (x, -x, y, -y, z, -z); default +y up, facing +z.
+        (x, -x, y, -y, z, -z, or "auto": read from the feet); default +y up, facing
+        +z. A given axis the feet clearly contradict is refused with the axis to give
+        (:mod:`capture.rigging.orientation`).
+    units: the mesh's length unit (m, dm, cm, mm, in), or "auto" (default): metres if
+        the body is 0.25-3 m tall, else the one unit that gives a person's height.
+        The avatar is always in metres.
     trace_memory: measure each stage's peak Python/numpy allocation with tracemalloc
         (slower; the process peak RSS is reported in any case).
     """
 
     up: str = "y"
     front: str = "z"
+    units: str = "auto"
     voxels: VoxelSettings = field(default_factory=VoxelSettings)
     fit: FitSettings = field(default_factory=FitSettings)
     weights: WeightSettings = field(default_factory=WeightSettings)
@@ -77,9 +74,13 @@ class RigSettings:
 class RigReport:
     """What :func:`rig_mesh` found and what it cost.
 
-    joints: {joint: [x, y, z]} in the avatar frame (metres if the mesh is in metres).
+    joints: {joint: [x, y, z]} in the avatar frame (metres).
     confidence: the skeleton fit's confidence in [0, 1]; checks: its per-check scores.
-    timings: {stage: seconds} for load, voxelize, skeleton, weights, assemble, total.
+    timings: {stage: seconds} for load, orient, voxelize, skeleton, weights, assemble,
+        total.
+    rotation, scale: the avatar's vertices are ``scale * (R @ input)`` (R (3, 3));
+        units: the input's unit name; up, front: the input's axes (as resolved);
+        orientation: the evidence (:class:`~capture.rigging.orientation.Orientation`).
     peak_rss_mb: the process's peak resident memory so far (MiB).
     stage_peak_mb: {stage: MiB} peak traced allocation per stage (trace_memory only).
     """
@@ -98,6 +99,11 @@ class RigReport:
     rotation: list
     landmarks: dict
     settings: dict
+    scale: float = 1.0
+    units: str = "m"
+    up: str = "y"
+    front: str = "z"
+    orientation: dict = field(default_factory=dict)
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -218,7 +224,7 @@ def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: d
     meta: extra ``avatar.meta`` entries (subject id, ...); the rig's own summary goes
         under ``meta["rig"]``.
     progress: optional ``callback(stage, seconds)`` called as each stage (load,
-        voxelize, skeleton, weights, assemble) finishes, for a command line to show.
+        orient, voxelize, skeleton, weights, assemble) finishes, for a command line to show.
     Returns ``(avatar, report)``. Raises :class:`RigError` (a ValueError) when the mesh
     does not look like a standing humanoid (the message gives the confidence and the
     failing checks), ``VoxelError``/``WeightError`` for unusable meshes.
@@ -227,13 +233,20 @@ def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: d
     st = _Stages(settings.trace_memory, progress)
     try:
         src = st.run("load", _as_input, mesh, faces)
-        R = frame_rotation(settings.up, settings.front)
-        v = src.vertices @ R.T
         f = src.faces
         if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
             raise RigError(f"faces: expected (F, 3) triangles, got shape {f.shape}")
-        if f.min() < 0 or f.max() >= len(v):
-            raise RigError(f"faces refer to vertices outside 0..{len(v) - 1}")
+        if f.min() < 0 or f.max() >= len(src.vertices):
+            raise RigError(f"faces refer to vertices outside 0..{len(src.vertices) - 1}")
+        if not np.isfinite(src.vertices[np.unique(f)]).all():
+            raise RigError("vertices: some vertices of the triangles are not finite (NaN or inf)")
+        orient: Orientation = st.run("orient", resolve_orientation, src.vertices, f,
+                                     settings.up, settings.front)
+        R = frame_rotation(orient.up, orient.front)
+        v = src.vertices @ R.T
+        units, scale = resolve_units(float(np.ptp(v[np.unique(f), 1])), settings.units)
+        if scale != 1.0:
+            v = v * scale
         grid: VoxelGrid = st.run("voxelize", voxelize, v, f, settings.voxels)
         fit: SkeletonFit = st.run("skeleton", fit_skeleton, grid, settings.fit)
         bones = skeleton_bones(fit.positions, PARENTS, fit.end_points())
@@ -247,12 +260,14 @@ def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: d
         timings=dict(st.timings), peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         stage_peak_mb=dict(st.peaks), vertex_count=int(len(v)), face_count=int(len(f)),
         voxel_size=float(grid.size), voxel_count=grid.count, weights_method=settings.weights.method,
-        rotation=R.tolist(), landmarks=dict(fit.landmarks), settings=settings.to_json())
+        rotation=R.tolist(), landmarks=dict(fit.landmarks), settings=settings.to_json(),
+        scale=scale, units=units, up=orient.up, front=orient.front, orientation=orient.to_json())
     rig_meta = {"method": "depth-carved voxels, anatomical skeleton fit, "
                           f"{settings.weights.method} weights",
                 "confidence": report.confidence, "timings_s": report.timings,
                 "voxel_size_m": report.voxel_size, "source": src.source,
-                "input_rotation": report.rotation}
+                "input_rotation": report.rotation, "input_scale": scale,
+                "input_units": UNIT_NAMES[units]}
     avatar = avatar.with_meta(rig=rig_meta)
     return avatar, report
 

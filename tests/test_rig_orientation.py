@@ -1,0 +1,161 @@
+"""Up axis, facing and units read from a humanoid mesh; given ones that contradict it refused."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from avatar_cli.main import main
+from avatars import gltf
+from capture.rigging import RigError, RigSettings, frame_rotation, rig_mesh
+from capture.rigging import makehuman_truth as mt
+from capture.rigging.orientation import (
+    AXIS_NAMES,
+    find_feet,
+    resolve_orientation,
+    resolve_units,
+    surface_samples,
+)
+from capture.subjects import HumanShape, MeshingSettings, parametric_human
+
+sys.path.insert(0, str(Path(__file__).parent))
+from test_rig_makehuman import assert_within_bounds, joint_errors  # noqa: E402
+
+#: Every (up, front) pair of coordinate axes: 6 x 4 frames.
+FRAMES = [(u, f) for u, f in itertools.product(AXIS_NAMES, AXIS_NAMES) if u.lstrip("-") != f.lstrip("-")]
+
+
+@pytest.fixture(scope="module")
+def human():
+    """The parametric human (1.75 m, A-pose, +y up, facing +z), no third-party data."""
+    return parametric_human(HumanShape(), MeshingSettings(voxel=0.012))
+
+
+def _stored(vertices, up, front):
+    """The avatar-frame ``vertices`` as a file would store them with that up and front."""
+    return np.asarray(vertices, np.float64) @ frame_rotation(up, front)
+
+
+def test_all_24_frames_are_read_from_the_feet(human):
+    assert len(FRAMES) == 24
+    for up, front in FRAMES:
+        v = _stored(human.vertices, up, front)
+        got = resolve_orientation(v, human.faces, "auto", "auto")
+        assert (got.up, got.front) == (up, front), (up, front, got)
+        assert got.detected_up == (up,) and got.facing == front
+        # Given correctly, the same frame is kept without complaint.
+        assert resolve_orientation(v, human.faces, up, front).front == front
+
+
+def test_the_feet_point_forward_by_a_foot_length(human):
+    feet = find_feet(surface_samples(human.vertices, human.faces), "y")
+    assert feet is not None and feet.up == "y"
+    # Two soles of similar size, toes ahead of the shins by 3-6 % of the height, parallel.
+    assert min(feet.areas) >= 0.4 * max(feet.areas)
+    assert 0.03 < feet.lead < 0.06 and feet.agreement > 0.9
+    assert np.allclose(feet.facing(), [0, 0, 1], atol=0.1)
+    # Along the other axes there is no pair of feet at the bottom.
+    p = surface_samples(human.vertices, human.faces)
+    assert [a for a in AXIS_NAMES if find_feet(p, a) is not None] == ["y"]
+
+
+@pytest.mark.parametrize("front,turn", [("-z", 180), ("x", 90), ("-x", 90)])
+def test_a_given_front_the_toes_contradict_is_refused(human, front, turn):
+    # The mesh faces `front`; rigging it as facing +z (the default) would swap left and
+    # right (or turn the rig 90 degrees): refused, naming the axis to give.
+    v = _stored(human.vertices, "y", front)
+    with pytest.raises(RigError) as info:
+        rig_mesh(v, human.faces)
+    msg = str(info.value)
+    assert f"faces {front}" in msg and f"--front {front}" in msg and f"{turn} degrees" in msg
+    av, rep = rig_mesh(v, human.faces, settings=RigSettings(front=front))
+    assert rep.front == front and rep.confidence >= 0.75
+
+
+def test_a_given_up_the_feet_contradict_is_refused(human):
+    v = _stored(human.vertices, "z", "-y")
+    with pytest.raises(RigError, match=r"stands along z; rig it with up='z' \(avatar rig --up z\)"):
+        rig_mesh(v, human.faces)
+
+
+def test_auto_rig_of_a_rotated_body_is_the_same_rig(human):
+    ref, ref_rep = rig_mesh(human.vertices, human.faces)
+    v = _stored(human.vertices, "-x", "y")
+    av, rep = rig_mesh(v, human.faces, settings=RigSettings(up="auto", front="auto"))
+    assert (rep.up, rep.front) == ("-x", "y")
+    assert np.allclose(av.mesh.vertices, ref.mesh.vertices, atol=1e-5)
+    # The voxel grid is re-aligned to the rotated extent: joints within a voxel or two.
+    assert np.abs(av.skeleton.rest_positions - ref.skeleton.rest_positions).max() < 0.02
+    assert rep.orientation["feet"]["up"] == "-x" and "faces y" in " ".join(rep.orientation["notes"])
+
+
+def test_shapes_without_feet_are_refused_by_auto():
+    pillar = trimesh.creation.cylinder(radius=0.15, height=1.7)
+    with pytest.raises(RigError, match="no axis of the mesh has a pair of feet"):
+        rig_mesh(pillar.vertices, pillar.faces, settings=RigSettings(up="auto"))
+    with pytest.raises(RigError, match="front='auto': no pair of feet at the bottom along y"):
+        rig_mesh(pillar.vertices, pillar.faces, settings=RigSettings(front="auto"))
+
+
+def test_units():
+    assert resolve_units(1.75) == ("m", 1.0)
+    assert resolve_units(0.3) == ("m", 1.0)                  # a doll in metres stays a doll
+    assert resolve_units(17.5) == ("dm", 0.1)
+    assert resolve_units(175.0) == ("cm", 0.01)
+    assert resolve_units(1750.0) == ("mm", 0.001)
+    # 110 units: 1.10 m in centimetres, 2.79 m in inches (taller than a person).
+    assert resolve_units(110.0) == ("cm", 0.01)
+    assert resolve_units(30.0) == ("in", 0.0254)             # 0.76 m; 0.30 m in cm is too small
+    with pytest.raises(RigError, match=r"0\.66 m if centimetres, 1\.67 m if inches.*--units cm or --units in"):
+        resolve_units(65.6)
+    with pytest.raises(RigError, match="no person's height"):
+        resolve_units(4.0)
+    assert resolve_units(4.0, "m") == ("m", 1.0)             # given units are taken as given
+    assert resolve_units(65.6, "in") == ("in", 0.0254)
+    with pytest.raises(RigError, match="units 'ft'"):
+        resolve_units(5.8, "ft")
+
+
+def test_a_body_in_decimetres_and_millimetres_rigs_in_metres(human):
+    ref, _ = rig_mesh(human.vertices, human.faces)
+    for scale, unit in ((10.0, "dm"), (1000.0, "mm"), (100.0, "cm")):
+        av, rep = rig_mesh(human.vertices * scale, human.faces)
+        assert rep.units == unit and rep.scale == pytest.approx(1 / scale)
+        assert np.allclose(av.mesh.vertices, ref.mesh.vertices, atol=1e-5)
+        assert np.abs(av.skeleton.rest_positions - ref.skeleton.rest_positions).max() < 1e-4
+        assert av.meta["rig"]["input_scale"] == pytest.approx(1 / scale)
+
+
+def test_makehuman_obj_as_shipped_rigs_within_the_bound(shared_data, tmp_path):
+    # MakeHuman's own body (decimetres), stored z-up facing -y in millimetres: every
+    # setting left to "auto", the joints meet the issue's bound against its joint cubes.
+    body = mt.truth_body(root=shared_data / "makehuman")
+    R = frame_rotation("z", "-y")
+    path = tmp_path / "body_mm_zup.obj"
+    trimesh.Trimesh(body.vertices @ R * 1000.0, body.faces, process=False).export(path)
+    av, rep = rig_mesh(path, settings=RigSettings(up="auto", front="auto"))
+    assert (rep.up, rep.front, rep.units) == ("z", "-y", "mm")
+    assert_within_bounds(joint_errors(av, body.joints), "MakeHuman, z-up millimetres, auto")
+
+
+def test_cli_reads_units_and_axes(human, tmp_path, capsys):
+    path = tmp_path / "zup_cm.ply"
+    trimesh.Trimesh(_stored(human.vertices, "z", "x") * 100.0, human.faces, process=False).export(path)
+    out, report = tmp_path / "out.glb", tmp_path / "rig.json"
+    assert main(["rig", str(path), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("avatar: error: up='y'") and "--up z" in err and not out.exists()
+    assert main(["rig", str(path), "-o", str(out), "--up", "auto", "--front", "auto",
+                 "--report", str(report)]) == 0
+    assert "in centimetres (x0.01)" in capsys.readouterr().err
+    avatar, _ = gltf.read(out)
+    height = float(np.ptp(avatar.mesh.vertices[:, 1]))
+    assert height == pytest.approx(float(np.ptp(human.vertices[:, 1])), abs=1e-4)
+    rep = json.loads(report.read_text())
+    assert (rep["up"], rep["front"], rep["units"], rep["scale"]) == ("z", "x", "cm", 0.01)
