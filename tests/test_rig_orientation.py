@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -159,3 +160,33 @@ def test_cli_reads_units_and_axes(human, tmp_path, capsys):
     assert height == pytest.approx(float(np.ptp(human.vertices[:, 1])), abs=1e-4)
     rep = json.loads(report.read_text())
     assert (rep["up"], rep["front"], rep["units"], rep["scale"]) == ("z", "x", "cm", 0.01)
+
+
+def test_all_24_frames_of_makehuman_bodies_poses_and_khronos_samples(shared_data):
+    # MakeHuman's five bodies, its base body with the arms in a T, close to the body and
+    # one of each, and the two Khronos samples, each stored in all 24 frames: every up
+    # and front axis read back from the feet.
+    from test_rig_makehuman import ARM_POSES, _pose_arms
+
+    root = shared_data / "makehuman"
+    meshes = {}
+    for name in [None, *mt.body_recipes(root)]:
+        body = mt.truth_body(name, root=root)
+        meshes[body.name] = (body.vertices, body.faces)
+    base = mt.truth_body(root=root)
+    weights = mt.canonical_weights(root=root)[base.source_index]
+    for pose, drops in ARM_POSES.items():
+        meshes[f"arms {pose}"] = (_pose_arms(base, weights, drops)[0], base.faces)
+    for name, front in (("CesiumMan", "x"), ("RiggedFigure", "z")):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", gltf.GltfWarning)
+            theirs, _ = gltf.read(shared_data / "gltf" / f"{name}.glb")
+        meshes[name] = (theirs.mesh.vertices @ frame_rotation("y", front).T, theirs.mesh.faces)
+    wrong = []
+    for name, (v, f) in meshes.items():
+        for up, front in FRAMES:
+            got = resolve_orientation(_stored(v, up, front), f, "auto", "auto")
+            if (got.up, got.front) != (up, front):
+                wrong.append((name, up, front, got.up, got.front))
+    assert len(meshes) * len(FRAMES) == 240 and not wrong, wrong
+
