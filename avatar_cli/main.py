@@ -233,7 +233,8 @@ def _build_settings(args):
     from capture.build import BuildSettings
 
     base = BuildSettings.fast(progress=True) if args.fast else BuildSettings()
-    rig = replace(base.rig, weights=replace(base.rig.weights, method=args.weights))
+    frame = {k: getattr(args, k) for k in ("up", "front", "units") if hasattr(args, k)}  # build only
+    rig = replace(base.rig, **frame, weights=replace(base.rig.weights, method=args.weights))
     return replace(base, rig=rig, keep_scans=args.keep_scans, motions=not args.no_motions)
 
 
@@ -393,6 +394,19 @@ def cmd_reconstruct(args) -> int:
 # ------------------------------------------------------------------ parser
 
 
+def with_mesh_frame(parser, what: str = ""):
+    parser.add_argument("--up", default="y", choices=("y", "-y", "z", "-z", "x", "-x", "auto"),
+                        help=f"the mesh's up axis, or auto: the axis with the feet at its bottom "
+                             f"(default y){what}")
+    parser.add_argument("--front", default="z", choices=("z", "-z", "x", "-x", "y", "-y", "auto"),
+                        help=f"the way the character faces, or auto: the way its toes point "
+                             f"(default z){what}")
+    parser.add_argument("--units", default="auto", choices=("auto", "m", "dm", "cm", "mm", "in"),
+                        help=f"the mesh's length unit; auto: metres unless the height says otherwise "
+                             f"(the avatar is in metres){what}")
+    return parser
+
+
 def with_build_options(parser):
     parser.add_argument("--library", help="library folder (default $AVATAR_LIBRARY or ./avatar-library)")
     parser.add_argument("--name", help="display name for a new subject")
@@ -487,6 +501,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "cluster address (needs pip install '.[dist]')")
     s.add_argument("--workers", type=int, help="with --ray local: CPUs for Ray (default all)")
     with_build_options(s)
+    with_mesh_frame(s, "; for a mesh file given as the source")
     s.set_defaults(func=cmd_build)
 
     s = sub.add_parser("reconstruct", help="a recorded session -> one watertight coloured mesh (PLY)")
@@ -499,13 +514,7 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("rig", help="rig a humanoid mesh (skeleton + skinning weights) into a GLB")
     s.add_argument("mesh", help=".ply, .obj or .glb (a rigged GLB is re-rigged from its mesh)")
     s.add_argument("-o", "--out", required=True)
-    s.add_argument("--up", default="y", choices=("y", "-y", "z", "-z", "x", "-x", "auto"),
-                   help="the mesh's up axis, or auto: the axis with the feet at its bottom (default y)")
-    s.add_argument("--front", default="z", choices=("z", "-z", "x", "-x", "y", "-y", "auto"),
-                   help="the way the character faces, or auto: the way its toes point (default z)")
-    s.add_argument("--units", default="auto", choices=("auto", "m", "dm", "cm", "mm", "in"),
-                   help="the mesh's length unit; auto: metres unless the height says otherwise "
-                        "(the GLB is in metres)")
+    with_mesh_frame(s)
     s.add_argument("--weights", default="heat", choices=("heat", "geodesic"))
     s.add_argument("--voxel", type=float, help="voxel size in metres (default: 192 cells along the height)")
     s.add_argument("--report", help="write a JSON report (joints, timings, memory, confidence)")

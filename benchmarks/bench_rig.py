@@ -5,7 +5,7 @@
 Rigs the MakeHuman body (13,380 vertices) and subdivided copies of it (about 120K and
 334K vertices, ``trimesh.remesh.subdivide_to_size``), with both weight methods, each case in
 a fresh subprocess so that its peak resident memory (``ru_maxrss``) is its own. Per
-stage: wall time (voxelize, skeleton, weights, assemble), the peak memory above the
+stage: wall time (orient, voxelize, skeleton, weights, assemble), the peak memory above the
 process's baseline after imports and mesh loading, and the joint error against the
 MakeHuman joint cubes. Goals: <= 1 s at 13K, <= 10 s and <= 1 GB at 334K, on 2 cores.
 Pinocchio's figures on this kind of machine (the issue: 1.9 s at 13K, 22.6 s at 120K,
@@ -176,13 +176,15 @@ def main() -> None:
             best["stage_peak_mb"] = spawn("trace", target, method)
             rows.append(best)
     print()
-    head = (f"{'vertices':>9} {'weights':>8} {'total s':>8} {'voxel s':>8} {'skel s':>7} {'wts s':>7} "
+    head = (f"{'vertices':>9} {'weights':>8} {'total s':>8} {'orient s':>8} {'voxel s':>8} {'skel s':>7} "
+            f"{'wts s':>7} "
             f"{'peak MB':>8} {'+base MB':>8} {'voxel':>7} {'err mean/max cm':>16}")
     print(head)
     print("-" * len(head))
     for r in rows:
         t = r["timings"]
-        print(f"{r['vertices']:>9,} {r['method']:>8} {t['total']:>8.2f} {t['voxelize']:>8.2f} "
+        print(f"{r['vertices']:>9,} {r['method']:>8} {t['total']:>8.2f} {t.get('orient', 0.0):>8.2f} "
+              f"{t['voxelize']:>8.2f} "
               f"{t['skeleton']:>7.2f} {t['weights']:>7.2f} {r['peak_rss_mb']:>8.0f} "
               f"{r['peak_rss_mb'] - r['baseline_rss_mb']:>8.0f} {r['voxel_mm']:>5.1f}mm "
               f"{r['mean_err_cm']:>7.2f} / {r['max_err_cm']:.2f}")

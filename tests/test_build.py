@@ -283,3 +283,29 @@ def test_library_stage_failure_leaves_no_new_subject(small_library, tmp_path, mo
     assert err.value.stage == "library" and "No space left" in str(err.value)
     assert tree(small_library.root) == before
     assert [s.id for s in small_library.subjects()] == ["tube"]
+
+
+def test_build_a_mesh_stored_z_up_in_centimetres(small_library, tmp_path, capsys):
+    # Another tool's scan: z-up, facing -y, centimetres. Without --up the rig stage
+    # refuses, naming the axis, and the library is untouched; with it the capture is in
+    # metres, +y up.
+    from capture.rigging import frame_rotation
+    from capture.subjects import HumanShape, MeshingSettings, parametric_human
+
+    human = parametric_human(HumanShape(height=1.70), MeshingSettings(voxel=0.014))
+    mesh = tmp_path / "scan_zup_cm.ply"
+    trimesh.Trimesh(human.vertices @ frame_rotation("z", "-y") * 100.0, human.faces,
+                    process=False).export(mesh)
+    before = tree(small_library.root)
+    args = ["build", str(mesh), "--subject", "ana", "--library", str(small_library.root), "--fast",
+            "--no-preview", "--no-motions"]
+    assert main(args) != 0
+    message = capsys.readouterr().err
+    assert "stage 'rig'" in message and "--up z" in message
+    assert tree(small_library.root) == before
+    assert main([*args, "--up", "z", "--front", "auto"]) == 0
+    lib = Library.open(small_library.root)
+    capture = lib.captures("ana")[-1]
+    assert capture.measurements["height_m"] == pytest.approx(float(np.ptp(human.vertices[:, 1])), abs=1e-3)
+    rig = lib.load(capture).meta["rig"]
+    assert rig["input_scale"] == pytest.approx(0.01) and rig["input_units"] == "centimetres"

@@ -81,7 +81,7 @@ def test_a_given_front_the_toes_contradict_is_refused(human, front, turn):
 
 def test_a_given_up_the_feet_contradict_is_refused(human):
     v = _stored(human.vertices, "z", "-y")
-    with pytest.raises(RigError, match=r"stands along z; rig it with up='z' \(avatar rig --up z\)"):
+    with pytest.raises(RigError, match=r"stands along z; rig it with up='z' \(--up z\)"):
         rig_mesh(v, human.faces)
 
 

@@ -212,7 +212,7 @@ def find_feet(points: np.ndarray, up: str) -> Feet | None:
 
 
 def _hint(setting: str, value: str) -> str:
-    return f"{setting}={value!r} (avatar rig --{setting} {value})"
+    return f"{setting}={value!r} (--{setting} {value})"
 
 
 def resolve_orientation(vertices, faces, up: str = "y", front: str = "z",
