@@ -324,9 +324,16 @@ def cmd_rig(args) -> int:
         print(f"  {stage:<10} {seconds:7.2f} s", file=sys.stderr)
 
     avatar, report = rig_mesh(args.mesh, settings=settings, progress=progress)
-    gltf.write(args.out, avatar)
+    clips, motion = [], None
+    if args.motions:
+        from avatars.animation import motion_set_onto
+
+        clips, motion = motion_set_onto(avatar)
+        progress("motions", motion["seconds"])
+    gltf.write(args.out, avatar, clips)
     if args.report:
-        Path(args.report).write_text(json.dumps(report.to_json(), indent=2, default=str))
+        out = report.to_json() if motion is None else {**report.to_json(), "motions": motion}
+        Path(args.report).write_text(json.dumps(out, indent=2, default=str))
     if args.preview:
         from runtime.preview import write_preview
 
@@ -519,6 +526,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--voxel", type=float, help="voxel size in metres (default: 192 cells along the height)")
     s.add_argument("--report", help="write a JSON report (joints, timings, memory, confidence)")
     s.add_argument("--preview", help="render a front view PNG")
+    s.add_argument("--motions", action="store_true",
+                   help="store the default motion set (idle, walk, run, jump, turn), retargeted, "
+                        "as the GLB's animations")
     s.set_defaults(func=cmd_rig)
 
     def with_view(parser):

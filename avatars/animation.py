@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from motions import Clip, bvh, deepmimic, humanoid_map
@@ -87,6 +87,22 @@ def retarget_onto(clips, avatar: Avatar, *, ik: bool = True, source_map=None,
         out.append(new)
         reports.append(report)
     return RetargetResult(out, reports, time.perf_counter() - t0)
+
+
+def motion_set_onto(avatar: Avatar, clips: dict | None = None) -> tuple[list[Clip], dict]:
+    """A named set of clips (default: the default motion set, idle, walk, run, jump,
+    turn) retargeted onto ``avatar``, each clip named by its key (the glTF animation's
+    name), and the figures a build or rig report keeps: seconds, and per clip its
+    frames, duration and foot sliding after IK (mm) and largest bone-direction error."""
+    source = dict(clips) if clips is not None else default_clips()
+    result = retarget_onto(list(source.values()), avatar)
+    named = [c if c.name == k else replace(c, name=k) for c, k in zip(result.clips, source)]
+    figures = {"seconds": round(result.seconds, 4), "clips": {
+        k: {"frames": c.frame_count, "duration_s": round(c.duration, 4),
+            "sliding_after_mm": [round(float(x), 3) for x in r.sliding_after_mm],
+            "direction_error_max_deg": round(float(r.direction_error_max_deg), 3)}
+        for k, c, r in zip(source, result.clips, result.reports)}}
+    return named, figures
 
 
 def retarget_file(source, onto, out, *, scale: float = 1.0, up: str = "y",

@@ -291,23 +291,9 @@ def reconstruction_quality(report) -> dict:
 
 
 def _retarget(avatar: Avatar, clips: dict | None):
-    from avatars.animation import retarget_onto
-    from motions.defaults import default_clips
+    from avatars.animation import motion_set_onto
 
-    source = dict(clips) if clips is not None else default_clips()
-    result = retarget_onto(list(source.values()), avatar)
-    named = [replace_name(c, k) for c, k in zip(result.clips, source)]
-    figures = {"seconds": round(result.seconds, 4), "clips": {
-        k: {"frames": c.frame_count, "duration_s": round(c.duration, 4),
-            "sliding_after_mm": [round(float(x), 3) for x in r.sliding_after_mm],
-            "direction_error_max_deg": round(float(r.direction_error_max_deg), 3)}
-        for k, c, r in zip(source, result.clips, result.reports)}}
-    return named, figures
-
-
-def replace_name(clip, name: str):
-    """``clip`` named ``name`` (the glTF animation's name)."""
-    return clip if clip.name == name else replace(clip, name=name)
+    return motion_set_onto(avatar, clips)
 
 
 __all__ = ["BUILD_STAGES", "BuildError", "BuildResult", "BuildSettings", "build", "is_session",

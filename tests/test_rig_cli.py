@@ -39,3 +39,19 @@ def test_rig_refuses_a_chair(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("avatar: error:") and "confidence" in err[-1]
     assert not (tmp_path / "chair.glb").exists()
+
+
+def test_rig_with_the_default_motions(shared_data, tmp_path, gltf_validator):
+    # One command from a mesh to an animated character: the default set retargeted onto
+    # the new rig and stored as the GLB's animations, with its foot-sliding figures.
+    out, report = tmp_path / "figure.glb", tmp_path / "rig.json"
+    assert main(["rig", str(shared_data / "gltf" / "RiggedFigure.glb"), "-o", str(out), "--motions",
+                 "--report", str(report)]) == 0
+    gltf_validator(out)
+    avatar, clips = gltf.read(out)
+    assert [c.name for c in clips] == ["idle", "walk", "run", "jump", "turn"]
+    assert all(c.skeleton.names == avatar.skeleton.names and c.frame_count > 10 for c in clips)
+    motions = json.loads(report.read_text())["motions"]
+    assert set(motions["clips"]) == {"idle", "walk", "run", "jump", "turn"}
+    # The retargeting's IK holds the planted feet: under a millimetre of sliding.
+    assert max(max(c["sliding_after_mm"]) for c in motions["clips"].values()) < 1.0
