@@ -316,9 +316,9 @@ def cmd_rig(args) -> int:
     from capture.rigging.orientation import UNIT_NAMES
 
     base = RigSettings()
+    voxels = base.voxels if args.voxel is None else replace(base.voxels, voxel_size=args.voxel)
     settings = replace(base, up=args.up, front=args.front, units=args.units,
-                       weights=replace(base.weights, method=args.weights),
-                       voxels=replace(base.voxels, voxel_size=args.voxel) if args.voxel else base.voxels)
+                       weights=replace(base.weights, method=args.weights), voxels=voxels)
 
     def progress(stage, seconds):
         print(f"  {stage:<10} {seconds:7.2f} s", file=sys.stderr)
@@ -604,10 +604,30 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
     print(f"note: {message}", file=sys.stderr)
 
 
+#: Options whose values may be negative axes ("--front -z"), which argparse would
+#: otherwise read as an unknown option.
+_AXIS_OPTIONS = ("--up", "--front")
+
+
+def _join_negative_axes(argv: list[str]) -> list[str]:
+    """``--front -z`` -> ``--front=-z`` (for the options in :data:`_AXIS_OPTIONS`)."""
+    out, i = [], 0
+    while i < len(argv):
+        tok = argv[i]
+        if tok in _AXIS_OPTIONS and i + 1 < len(argv) and argv[i + 1].lower() in ("-x", "-y", "-z"):
+            out.append(f"{tok}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(tok)
+        i += 1
+    return out
+
+
 def main(argv=None) -> int:
     import warnings
 
     warnings.showwarning = _show_warning
+    argv = _join_negative_axes(list(sys.argv[1:] if argv is None else argv))
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -190,3 +190,14 @@ def test_all_24_frames_of_makehuman_bodies_poses_and_khronos_samples(shared_data
                 wrong.append((name, up, front, got.up, got.front))
     assert len(meshes) * len(FRAMES) == 240 and not wrong, wrong
 
+
+
+def test_cli_takes_negative_axes_and_refuses_a_zero_voxel(human, tmp_path, capsys):
+    # "--front -z" is an axis, not an option (argparse alone would refuse it).
+    path = tmp_path / "backwards.ply"
+    trimesh.Trimesh(_stored(human.vertices, "y", "-z"), human.faces, process=False).export(path)
+    out = tmp_path / "out.glb"
+    assert main(["rig", str(path), "-o", str(out), "--front", "-z"]) == 0
+    assert "facing -z" in capsys.readouterr().err
+    assert main(["rig", str(path), "-o", str(out), "--front", "-z", "--voxel", "0"]) == 2
+    assert "voxel_size must be a positive number" in capsys.readouterr().err
