@@ -135,8 +135,10 @@ def cmd_library_export(args) -> int:
 
     lib = _library(args)
     capture = lib.capture(args.subject, args.capture) if args.capture else lib.latest(args.subject)
-    out = gltf.write(args.out, lib.load(capture))
-    print(f"wrote {out} from {capture.subject_id}/{capture.id}")
+    avatar, clips = lib.load_animated(capture)
+    out = gltf.write(args.out, avatar, clips)
+    names = f" with {len(clips)} animations ({', '.join(c.name for c in clips)})" if clips else ""
+    print(f"wrote {out} from {capture.subject_id}/{capture.id}{names}")
     return 0
 
 
@@ -466,13 +468,14 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--trends", action="store_true", help="with --json: an object of the captures "
                    "and each measurement's trend (rate, 95%% interval, scatter)")
     s.set_defaults(func=cmd_library_timeline)
-    s = with_lib(lsub.add_parser("add", help="add a rigged glTF/GLB as a capture"))
+    s = with_lib(lsub.add_parser("add", help="add a rigged glTF/GLB as a capture (its animations kept)"))
     s.add_argument("file")
     s.add_argument("--subject", required=True)
     s.add_argument("--name", help="display name for a new subject")
     s.add_argument("--date", help="capture time, ISO 8601 (default now)")
     s.set_defaults(func=cmd_library_add)
-    s = with_lib(lsub.add_parser("export", help="write a capture's avatar to a glTF/GLB file"))
+    s = with_lib(lsub.add_parser("export", help="write a capture's avatar and its animations to a "
+                                                "glTF/GLB file"))
     s.add_argument("subject")
     s.add_argument("out")
     s.add_argument("--capture", help="capture id (default the latest)")

@@ -766,6 +766,12 @@ class Library:
         (missing, truncated: expected N bytes, found M; checksum mismatch; glTF parse
         error), UnknownCapture/UnknownSubject/Invalid*Id for bad names.
         """
+        return self.load_animated(capture, capture_id)[0]
+
+    def load_animated(self, capture: Capture | tuple[str, str] | str, capture_id: str | None = None
+                      ) -> tuple[Avatar, list]:
+        """:meth:`load`, with the motion clips stored in avatar.glb (a build stores the
+        default motion set retargeted onto the avatar): ``(avatar, clips)``."""
         subject_id, capture_id = self._capture_ref(capture, capture_id)
         record = self.capture(subject_id, capture_id)
         if record.error is not None:
@@ -775,12 +781,12 @@ class Library:
 
         path = record.path / AVATAR_FILE
         try:
-            avatar, _clips = gltf.read_bytes(data, str(path))
+            avatar, clips = gltf.read_bytes(data, str(path))
         except ValueError as exc:
             raise DamagedCapture(f"capture {subject_id}/{capture_id}: {path} does not parse "
                                  f"as glTF: {exc}") from None
         return avatar.with_meta(**{**record.meta, "subject": subject_id, "capture": capture_id,
-                                   "captured_at": _iso(record.captured_at)})
+                                   "captured_at": _iso(record.captured_at)}), clips
 
     @staticmethod
     def _capture_ref(capture, capture_id) -> tuple[str, str]:

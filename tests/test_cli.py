@@ -4,6 +4,7 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from avatar_cli.main import main
@@ -88,7 +89,13 @@ def test_library_commands_and_root_precedence(tmp_path, glb, monkeypatch, capsys
     assert "1.8000" in capsys.readouterr().out
     out = tmp_path / "back.glb"
     assert main(["library", "export", "bob", str(out)]) == 0
-    assert gltf.read(out)[0].mesh.vertex_count == 386
+    assert "with 1 animations (bend)" in capsys.readouterr().out
+    back, clips = gltf.read(out)
+    assert back.mesh.vertex_count == 386
+    # The added file's animation went into the library and comes back out with it.
+    _, theirs = gltf.read(glb)
+    assert [c.name for c in clips] == ["bend"]
+    assert np.allclose(clips[0].rotations, theirs[0].rotations, atol=1e-6)
     gltf_validator(out, env_lib / "subjects" / "bob" / "captures" / "2026-12-01T100000Z" / "avatar.glb")
     # default root when neither is given: ./avatar-library
     monkeypatch.delenv("AVATAR_LIBRARY")

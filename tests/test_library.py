@@ -738,3 +738,21 @@ def test_processes_write_concurrently(alice, tube, tmp_path, same_time):
         assert capture.error is None
         assert_same_avatar(alice.load(capture), tube)
     assert staging_entries(alice) == []
+
+
+def test_clips_stored_with_a_capture_load_back(tmp_path):
+    from avatars.synthetic import bend_clip_rotations
+    from motions import Clip
+
+    lib = Library.open(tmp_path / "lib", create=True)
+    lib.add_subject("ann")
+    a = tube_avatar(joints=3)
+    clip = Clip(a.skeleton, 30.0, bend_clip_rotations(a.skeleton, 31), [[0, 0, 0]] * 31, name="bend")
+    cap = lib.add_capture("ann", a, "2026-12-01T08:00:00Z", clips=[clip])
+    avatar, clips = lib.load_animated(cap)
+    assert [c.name for c in clips] == ["bend"] and clips[0].frame_count == 31
+    assert np.allclose(clips[0].rotations, clip.rotations, atol=1e-6)
+    assert avatar.meta["capture"] == cap.id
+    assert lib.load(cap).mesh.vertex_count == avatar.mesh.vertex_count
+    bare = lib.add_capture("ann", a, "2026-12-02T08:00:00Z")
+    assert lib.load_animated(bare)[1] == []
