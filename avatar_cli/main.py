@@ -345,6 +345,8 @@ def cmd_rig(args) -> int:
     read = [f"up {report.up}, facing {report.front}"]
     if report.units != "m":
         read.append(f"in {UNIT_NAMES[report.units]} (x{report.scale:g})")
+    if report.floor_faces_removed:
+        read.append(f"standing on a floor or base ({report.floor_faces_removed} triangles left out)")
     print(f"read {args.mesh} as {', '.join(read)}: {height:.3f} m tall",
           file=sys.stderr)
     print(f"rigged {args.mesh}: {avatar.mesh.vertex_count} vertices, {avatar.skeleton.joint_count} "

@@ -19,6 +19,7 @@ from capture.rigging import makehuman_truth as mt
 from capture.rigging.orientation import (
     AXIS_NAMES,
     find_feet,
+    floor_top,
     resolve_orientation,
     resolve_units,
     surface_samples,
@@ -49,7 +50,7 @@ def test_all_24_frames_are_read_from_the_feet(human):
         v = _stored(human.vertices, up, front)
         got = resolve_orientation(v, human.faces, "auto", "auto")
         assert (got.up, got.front) == (up, front), (up, front, got)
-        assert got.detected_up == (up,) and got.facing == front
+        assert got.detected_up == (up,) and got.facing == front and got.floor is None
         # Given correctly, the same frame is kept without complaint.
         assert resolve_orientation(v, human.faces, up, front).front == front
 
@@ -186,7 +187,7 @@ def test_all_24_frames_of_makehuman_bodies_poses_and_khronos_samples(shared_data
     for name, (v, f) in meshes.items():
         for up, front in FRAMES:
             got = resolve_orientation(_stored(v, up, front), f, "auto", "auto")
-            if (got.up, got.front) != (up, front):
+            if (got.up, got.front) != (up, front) or got.floor is not None:
                 wrong.append((name, up, front, got.up, got.front))
     assert len(meshes) * len(FRAMES) == 240 and not wrong, wrong
 
@@ -201,3 +202,70 @@ def test_cli_takes_negative_axes_and_refuses_a_zero_voxel(human, tmp_path, capsy
     assert "facing -z" in capsys.readouterr().err
     assert main(["rig", str(path), "-o", str(out), "--front", "-z", "--voxel", "0"]) == 2
     assert "voxel_size must be a positive number" in capsys.readouterr().err
+
+
+def _floor_under(vertices, shape: str):
+    """A floor patch (1 cm box, 1.2 m square), a base (3 cm disc, 0.7 m across) or a big
+    floor (3 m square) whose top touches the soles of ``vertices`` (+y up)."""
+    if shape == "base":
+        plate = trimesh.creation.cylinder(radius=0.35, height=0.03,
+                                          transform=trimesh.transformations.rotation_matrix(np.pi / 2, [1, 0, 0]))
+    else:
+        side = 3.0 if shape == "big" else 1.2
+        plate = trimesh.creation.box((side, 0.01, side))
+    plate.apply_translation([0, vertices[:, 1].min() - plate.bounds[1][1], 0])
+    return plate
+
+
+@pytest.mark.parametrize("shape", ["patch", "base", "big"])
+def test_a_floor_or_base_under_the_feet_is_left_out(shared_data, shape):
+    # Without this the rigger sees one piece at the bottom ("no pair of feet").
+    body = mt.truth_body(root=shared_data / "makehuman")
+    plate = _floor_under(body.vertices, shape)
+    v = np.vstack([body.vertices, plate.vertices])
+    f = np.vstack([body.faces, plate.faces + len(body.vertices)])
+    av, rep = rig_mesh(v, f)
+    assert rep.floor_faces_removed == len(plate.faces)          # the plate, and nothing of the body
+    assert av.mesh.vertex_count == len(body.vertices)
+    assert rep.orientation["floor"] - body.vertices[:, 1].min() < 0.005
+    assert_within_bounds(joint_errors(av, body.joints), f"MakeHuman on a {shape}")
+    # Read along the right axis when up is left to "auto" too.
+    R = frame_rotation("z", "-y")
+    av2, rep2 = rig_mesh(v @ R, f, settings=RigSettings(up="auto", front="auto"))
+    assert (rep2.up, rep2.front, rep2.floor_faces_removed) == ("z", "-y", len(plate.faces))
+
+
+def test_a_scan_welded_to_its_floor(shared_data):
+    # One surface: Poisson through samples of the body and of a 2 cm slab the feet sink
+    # 4 mm into, as a scanner that kept the floor gives. The slab's surface goes; the
+    # joints keep the bound.
+    import open3d as o3d
+
+    body = mt.truth_body(root=shared_data / "makehuman")
+    mesh = trimesh.Trimesh(body.vertices, body.faces, process=False)
+    slab = trimesh.creation.box((1.0, 0.02, 1.0))
+    slab.apply_translation([0, body.vertices[:, 1].min() - 0.006, 0])
+    p, fi = trimesh.sample.sample_surface_even(mesh, 60000, seed=1)
+    q, qi = trimesh.sample.sample_surface_even(slab, 30000, seed=2)
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.vstack([p, q])))
+    cloud.normals = o3d.utility.Vector3dVector(np.vstack([mesh.face_normals[fi], slab.face_normals[qi]]))
+    scan, _ = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(cloud, depth=8)
+    v, f = np.asarray(scan.vertices), np.asarray(scan.triangles)
+    av, rep = rig_mesh(v, f)
+    kept = av.mesh.vertices
+    # The slab (1 m square) is gone: what is left is no wider than the body.
+    assert np.ptp(kept[:, 0]) < np.ptp(body.vertices[:, 0]) + 0.02
+    assert np.ptp(kept[:, 2]) < np.ptp(body.vertices[:, 2]) + 0.02
+    assert rep.floor_faces_removed > 0.3 * len(f)
+    assert_within_bounds(joint_errors(av, body.joints), "MakeHuman scanned with its floor")
+
+
+def test_no_floor_is_found_under_bare_feet_or_flat_ends(human):
+    p = surface_samples(human.vertices, human.faces)
+    assert all(floor_top(p, a) is None for a in AXIS_NAMES)
+    # A pillar's flat end is as wide as what stands on it: no floor to cut away.
+    pillar = trimesh.creation.cylinder(radius=0.15, height=1.7)
+    p = surface_samples(pillar.vertices, pillar.faces)
+    assert all(floor_top(p, a) is None for a in AXIS_NAMES)
+    av, rep = rig_mesh(human.vertices, human.faces)
+    assert rep.floor_faces_removed == 0 and av.mesh.vertex_count == len(human.vertices)

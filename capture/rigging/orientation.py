@@ -25,6 +25,10 @@ rigger reads both from the mesh, before anything else:
   a person's height (0.5-2.6 m); a height two units could explain (68 units: 0.68 m in
   cm, 1.73 m in inches) is refused with both readings rather than guessed.
 
+- **Floor**: a scan that kept the floor, or a figure on a base, has one wide piece at
+  its bottom, not two feet. Along each candidate axis, a floor is looked for first
+  (:func:`floor_top`) and the feet above it; the rigger leaves the floor's surface out.
+
 A given up or front axis is checked against the same evidence: when the feet say
 clearly that the mesh stands or faces another way, rigging stops with a message that
 names the axis to pass, instead of returning a mirrored or backwards rig.
@@ -67,6 +71,16 @@ MIN_UP_EXTENT = 0.7
 #: and the least cosine between the two feet's directions.
 MIN_FOOT_LEAD = 0.015
 MIN_FEET_AGREEMENT = 0.5
+#: Floor or base under the feet (:func:`floor_top`): slice thickness, search depth and
+#: how many slices the footprint must stay small (fractions of the extent), the least
+#: footprint (fraction of the extent squared) and the drop that ends it.
+FLOOR_SLICE = 0.005
+FLOOR_SEARCH = 0.08
+FLOOR_STAY = 5
+MIN_FLOOR_AREA = 0.02
+FLOOR_DROP = 0.4
+FLOOR_MARGIN = 0.0015
+FLOOR_WIDER = 2.5
 #: ``front="auto"``: the feet's direction within ~37 degrees of an axis.
 MIN_AUTO_FRONT_COS = 0.8
 #: A given front axis is refused when the feet point more than 60 degrees from it.
@@ -125,6 +139,8 @@ class Orientation:
     detected_up: the axes with a pair of feet at their bottom.
     facing: the horizontal axis the feet point along (None: they do not say clearly).
     feet: the feet along ``up`` (None when none were found there).
+    floor: the height along ``up`` (input units) up to which the mesh is a floor patch
+        or base under the feet (:func:`floor_top`), to be left out; None: none.
     """
 
     up: str
@@ -133,6 +149,7 @@ class Orientation:
     facing: str | None = None
     feet: Feet | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
+    floor: float | None = None
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -160,6 +177,74 @@ def _across(u: np.ndarray) -> np.ndarray:
     e1 = np.cross(u, np.eye(3)[int(np.argmin(np.abs(u)))])
     e1 /= np.linalg.norm(e1)
     return np.stack([e1, np.cross(u, e1)])
+
+
+def _largest_piece(q: np.ndarray) -> float:
+    """Area (cells of :data:`CELL`) of the largest connected piece that 2-D points fill."""
+    if len(q) == 0:
+        return 0.0
+    cell = np.floor((q - q.min(axis=0)) / CELL).astype(np.int64)
+    grid = np.zeros(tuple(cell.max(axis=0) + 1), bool)
+    grid[cell[:, 0], cell[:, 1]] = True
+    grid = ndimage.binary_closing(np.pad(grid, 2), iterations=1)[2:-2, 2:-2]
+    labels, n = ndimage.label(grid, structure=np.ones((3, 3), bool))
+    return float(np.bincount(labels.ravel())[1:].max() * CELL ** 2) if n else 0.0
+
+
+def floor_top(points: np.ndarray, up: str) -> float | None:
+    """The height along ``up`` (input units) below which ``points`` (surface samples)
+    are a floor patch or a base the figure stands on, or None when there is none.
+
+    Rule: in slices 0.5 % of the extent thick from the bottom, the footprint (cells of
+    1 % of the extent the samples fill) of the lowest slices is a floor when one
+    connected piece of it is at least 2 % of the extent squared (two soles are two
+    pieces of 0.7-1.1 % each); within the lowest 8 % of the extent the footprint falls
+    to 40 % of it or less and stays there for the next 2.5 %; and the floor's footprint
+    is at least 2.5 times the bounding rectangle of what stands on it there (1st to
+    99th percentiles; feet on a 1.2 m floor patch: about 16 times; a pillar's flat end
+    or a chair's backrest edge: about 1). The floor's top is the highest sample below
+    that slice outside the footprint of what stands on it, plus a margin of 0.15 % of
+    the extent.
+    """
+    u = axis_vector(up)
+    h = points @ u
+    lo, extent = float(h.min()), float(np.ptp(h))
+    if extent <= 0:
+        return None
+    q = points @ _across(u).T / extent
+    step = FLOOR_SLICE * extent
+    k_of = np.floor((h - lo) / step).astype(np.int64)
+    n_slices = int(np.ceil(FLOOR_SEARCH / FLOOR_SLICE)) + FLOOR_STAY
+    area = np.zeros(n_slices)
+    for k in range(n_slices):
+        sel = q[k_of == k]
+        if len(sel):
+            area[k] = len(np.unique(np.floor(sel / CELL).astype(np.int64), axis=0)) * CELL ** 2
+    base = area[:2].max()
+    if base < MIN_FLOOR_AREA or _largest_piece(q[k_of < 2]) < MIN_FLOOR_AREA:
+        return None     # a figure's two soles are two pieces, each well under a floor's area
+    for k in range(1, n_slices - FLOOR_STAY):
+        if area[k:k + FLOOR_STAY].max() <= FLOOR_DROP * base:
+            break
+    else:
+        return None
+    # What stands on it must be much narrower than it (a pillar's flat end is as wide
+    # as the pillar, a chair's backrest as its top edge).
+    cell = np.floor(q / CELL).astype(np.int64)
+    above = (k_of >= k) & (k_of < k + FLOOR_STAY)
+    # (from the second slice on: the first may still hold a scanned floor's rounded rim)
+    standing = (k_of > k) & (k_of <= k + FLOOR_STAY)
+    lo_q, hi_q = np.percentile(q[standing], [1, 99], axis=0) if standing.sum() > 10 else (0.0, np.inf)
+    if base < FLOOR_WIDER * float(np.prod(np.asarray(hi_q) - lo_q)):
+        return None
+    # The floor's top: the highest sample below slice k outside the footprint of what
+    # stands on it (slices k and above, a cell around), plus a margin.
+    feet = {tuple(c + d) for c in np.unique(cell[above], axis=0)
+            for d in ((0, 0), (1, 0), (-1, 0), (0, 1), (0, -1), (1, 1), (1, -1), (-1, 1), (-1, -1))}
+    below = np.flatnonzero(k_of < k)
+    alone = np.array([tuple(c) not in feet for c in cell[below]], bool)
+    top = float(h[below[alone]].max()) if alone.any() else lo + k * step
+    return top + FLOOR_MARGIN * extent
 
 
 def find_feet(points: np.ndarray, up: str) -> Feet | None:
@@ -229,7 +314,9 @@ def resolve_orientation(vertices, faces, up: str = "y", front: str = "z",
         if value != "auto":
             axis_vector(value)
     p = surface_samples(vertices, faces) if points is None else points
-    found = {a: find_feet(p, a) for a in AXIS_NAMES}
+    floors = {a: floor_top(p, a) for a in AXIS_NAMES}
+    found = {a: find_feet(p if floors[a] is None else p[p @ axis_vector(a) > floors[a]], a)
+             for a in AXIS_NAMES}
     standing = tuple(a for a, feet in found.items() if feet is not None)
     notes = []
     if up == "auto":
@@ -246,6 +333,8 @@ def resolve_orientation(vertices, faces, up: str = "y", front: str = "z",
                        f"has one along {standing[0]}: it stands along {standing[0]}; rig it with "
                        f"{_hint('up', standing[0])} or up='auto'")
     feet = found[up]
+    if floors[up] is not None:
+        notes.append(f"stands on a floor or base up to {floors[up]:.4g} along {up} (left out)")
     facing = None
     cos = {}
     if feet is not None and feet.facing() is not None:
@@ -274,7 +363,7 @@ def resolve_orientation(vertices, faces, up: str = "y", front: str = "z",
                        f"{angle:.0f} degrees from {front}), so the character faces {best}; rigged "
                        f"as facing {front}, {harm}; rig it with {_hint('front', best)} or "
                        f"front='auto'")
-    return Orientation(up, front, standing, facing, feet, tuple(notes))
+    return Orientation(up, front, standing, facing, feet, tuple(notes), floors[up])
 
 
 def resolve_units(height: float, units: str = "auto") -> tuple[str, float]:
@@ -303,5 +392,5 @@ def resolve_units(height: float, units: str = "auto") -> tuple[str, float]:
                    f"units (--units {' or --units '.join(fits)})")
 
 
-__all__ = ["AXIS_NAMES", "Feet", "Orientation", "UNITS", "axis_name", "axis_vector", "find_feet",
+__all__ = ["AXIS_NAMES", "Feet", "Orientation", "UNITS", "axis_name", "axis_vector", "find_feet", "floor_top",
            "resolve_orientation", "resolve_units", "surface_samples"]

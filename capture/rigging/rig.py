@@ -32,6 +32,9 @@ from .skeleton_fit import NAMES, PARENTS, FitSettings, RigError, SkeletonFit, fi
 from .voxels import VoxelGrid, VoxelSettings, voxelize
 from .weights import WeightSettings, compute_weights, skeleton_bones
 
+#: A floor piece's least area, as a fraction of the height squared (two soles: ~1.6 %).
+FLOOR_PIECE_AREA = 0.01
+
 
 def frame_rotation(up: str = "y", front: str = "z") -> np.ndarray:
     """The rotation (3, 3) taking the mesh's frame (``up`` axis, facing ``front``) to
@@ -81,6 +84,8 @@ class RigReport:
     rotation, scale: the avatar's vertices are ``scale * (R @ input)`` (R (3, 3));
         units: the input's unit name; up, front: the input's axes (as resolved);
         orientation: the evidence (:class:`~capture.rigging.orientation.Orientation`).
+    floor_faces_removed: triangles of a floor patch or base under the feet left out
+        (with the vertices only they used).
     peak_rss_mb: the process's peak resident memory so far (MiB).
     stage_peak_mb: {stage: MiB} peak traced allocation per stage (trace_memory only).
     """
@@ -104,6 +109,7 @@ class RigReport:
     up: str = "y"
     front: str = "z"
     orientation: dict = field(default_factory=dict)
+    floor_faces_removed: int = 0
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -163,6 +169,41 @@ def load_mesh(path) -> _Input:
         if image is not None:
             texture = np.asarray(image.convert("RGBA"), np.uint8)
     return _Input(v, f, None, colors, uv, texture, source=path.name)
+
+
+def _without_floor(src: _Input, up: np.ndarray, top: float) -> tuple[_Input, int]:
+    """``src`` without the floor or base under the feet: the pieces of surface lying
+    wholly below height ``top`` along ``up`` (pieces joined by shared vertices) whose
+    area is at least 1 % of the height squared, and the vertices only they used. The
+    flat bottom of a sole standing on a separate floor is a smaller piece, and stays."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    h = src.vertices @ up
+    low = np.flatnonzero((h[src.faces] <= top).all(axis=1))
+    if len(low) == 0:
+        return src, 0
+    fl = src.faces[low]
+    incidence = sparse.csr_matrix((np.ones(fl.size), (np.repeat(np.arange(len(low)), 3), fl.ravel())),
+                                  shape=(len(low), len(src.vertices)))
+    _, label = connected_components(incidence @ incidence.T, directed=False)
+    t = src.vertices[fl]
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    piece_area = np.bincount(label, weights=area)
+    height = float(np.ptp(h[np.unique(src.faces)]))
+    drop = np.zeros(len(src.faces), bool)
+    drop[low[piece_area[label] >= FLOOR_PIECE_AREA * height ** 2]] = True
+    if not drop.any():
+        return src, 0
+    if drop.all():
+        raise RigError("the whole mesh lies in what looks like a floor under the feet")
+    faces = src.faces[~drop]
+    used = np.unique(faces)
+    remap = np.full(len(src.vertices), -1, np.int64)
+    remap[used] = np.arange(len(used))
+    pick = (lambda a: None if a is None else np.asarray(a)[used])   # noqa: E731
+    return (_Input(src.vertices[used], remap[faces], pick(src.normals), pick(src.colors), pick(src.uv),
+                   src.texture, src.base_color, src.source), int(drop.sum()))
 
 
 def _from_skinned(mesh: SkinnedMesh, source: str) -> _Input:
@@ -242,6 +283,10 @@ def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: d
             raise RigError("vertices: some vertices of the triangles are not finite (NaN or inf)")
         orient: Orientation = st.run("orient", resolve_orientation, src.vertices, f,
                                      settings.up, settings.front)
+        floor_faces = 0
+        if orient.floor is not None:
+            src, floor_faces = _without_floor(src, axis_vector(orient.up), orient.floor)
+            f = src.faces
         R = frame_rotation(orient.up, orient.front)
         v = src.vertices @ R.T
         units, scale = resolve_units(float(np.ptp(v[np.unique(f), 1])), settings.units)
@@ -261,7 +306,8 @@ def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: d
         stage_peak_mb=dict(st.peaks), vertex_count=int(len(v)), face_count=int(len(f)),
         voxel_size=float(grid.size), voxel_count=grid.count, weights_method=settings.weights.method,
         rotation=R.tolist(), landmarks=dict(fit.landmarks), settings=settings.to_json(),
-        scale=scale, units=units, up=orient.up, front=orient.front, orientation=orient.to_json())
+        scale=scale, units=units, up=orient.up, front=orient.front, orientation=orient.to_json(),
+        floor_faces_removed=floor_faces)
     rig_meta = {"method": "depth-carved voxels, anatomical skeleton fit, "
                           f"{settings.weights.method} weights",
                 "confidence": report.confidence, "timings_s": report.timings,
