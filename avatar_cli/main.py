@@ -136,10 +136,29 @@ def cmd_library_export(args) -> int:
     lib = _library(args)
     capture = lib.capture(args.subject, args.capture) if args.capture else lib.latest(args.subject)
     avatar, clips = lib.load_animated(capture)
+    if _is_vrm(args.out):
+        out = _write_vrm(args.out, avatar, lib.subject(args.subject).display_name, args.author)
+        print(f"wrote {out} from {capture.subject_id}/{capture.id}")
+        return 0
     out = gltf.write(args.out, avatar, clips)
     names = f" with {len(clips)} animations ({', '.join(c.name for c in clips)})" if clips else ""
     print(f"wrote {out} from {capture.subject_id}/{capture.id}{names}")
     return 0
+
+
+def _is_vrm(path) -> bool:
+    return Path(path).suffix.lower() == ".vrm"
+
+
+def _write_vrm(path, avatar, name: str, authors) -> Path:
+    """Write a VRM 1.0 file (re-posed into the VRM T-pose) and say what the re-posing did."""
+    from avatars.vrm import VrmMeta, write_vrm
+
+    out, report = write_vrm(path, avatar, VrmMeta(name=name, authors=tuple(authors or ("rapid-avatar",))))
+    turns = ", ".join(f"{k} {v:.0f}" for k, v in report.turns_deg.items() if "UpperArm" in k or "Foot" in k)
+    print(f"VRM T-pose: turned {turns} degrees; volume {report.volume_change * 100:+.1f} %",
+          file=sys.stderr)
+    return out
 
 
 def _motion_store(args):
@@ -325,6 +344,8 @@ def cmd_rig(args) -> int:
     def progress(stage, seconds):
         print(f"  {stage:<10} {seconds:7.2f} s", file=sys.stderr)
 
+    if args.motions and _is_vrm(args.out):
+        raise ValueError("--motions: a .vrm file holds no animations (VRM keeps motion apart)")
     avatar, report = rig_mesh(args.mesh, settings=settings, progress=progress)
     clips, motion = [], None
     if args.motions:
@@ -332,7 +353,10 @@ def cmd_rig(args) -> int:
 
         clips, motion = motion_set_onto(avatar)
         progress("motions", motion["seconds"])
-    gltf.write(args.out, avatar, clips)
+    if _is_vrm(args.out):
+        _write_vrm(args.out, avatar, Path(args.mesh).stem, args.author)
+    else:
+        gltf.write(args.out, avatar, clips)
     if args.report:
         out = report.to_json() if motion is None else {**report.to_json(), "motions": motion}
         Path(args.report).write_text(json.dumps(out, indent=2, default=str))
@@ -479,8 +503,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = with_lib(lsub.add_parser("export", help="write a capture's avatar and its animations to a "
                                                 "glTF/GLB file"))
     s.add_argument("subject")
-    s.add_argument("out")
+    s.add_argument("out", help="OUT.glb / .gltf, or OUT.vrm: VRM 1.0, re-posed into the VRM T-pose "
+                               "(no animations)")
     s.add_argument("--capture", help="capture id (default the latest)")
+    s.add_argument("--author", action="append", help="VRM author (repeatable; default rapid-avatar)")
     s.set_defaults(func=cmd_library_export)
 
     s = sub.add_parser("capture", help="record the four key poses (simulated or a real sensor)")
@@ -525,7 +551,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("rig", help="rig a humanoid mesh (skeleton + skinning weights) into a GLB")
     s.add_argument("mesh", help=".ply, .obj or .glb (a rigged GLB is re-rigged from its mesh)")
-    s.add_argument("-o", "--out", required=True)
+    s.add_argument("-o", "--out", required=True, help="OUT.glb / .gltf, or OUT.vrm: VRM 1.0, re-posed "
+                                                      "into the VRM T-pose")
+    s.add_argument("--author", action="append", help="VRM author (repeatable; default rapid-avatar)")
     with_mesh_frame(s)
     s.add_argument("--weights", default="heat", choices=("heat", "geodesic"))
     s.add_argument("--voxel", type=float, help="voxel size in metres (default: 192 cells along the height)")

@@ -121,7 +121,7 @@ def _png_bytes(image: np.ndarray) -> bytes:
     return out.getvalue()
 
 
-def _build(avatar: Avatar, clips) -> tuple[gl.GLTF2, bytes]:
+def _build(avatar: Avatar, clips, extensions: dict | None = None) -> tuple[gl.GLTF2, bytes]:
     mesh, skel = avatar.mesh, avatar.skeleton
     j = skel.joint_count
     doc = gl.GLTF2(asset=gl.Asset(version="2.0", generator=f"{GENERATOR} {_version()}"))
@@ -170,6 +170,9 @@ def _build(avatar: Avatar, clips) -> tuple[gl.GLTF2, bytes]:
         _add_animation(doc, buf, skel, clip, k)
 
     doc.extras = {EXTRAS_KEY: {"format": FORMAT, "meta": dict(avatar.meta)}}
+    if extensions:
+        doc.extensionsUsed = sorted(extensions)
+        doc.extensions = dict(extensions)
     blob = buf.blob()
     doc.buffers.append(gl.Buffer(byteLength=len(blob)))
     return doc, blob
@@ -199,9 +202,11 @@ def _add_animation(doc: gl.GLTF2, buf: _Buffer, skel: Skeleton, clip: Clip, k: i
                                        extras=extras))
 
 
-def to_glb_bytes(avatar: Avatar, clips=()) -> bytes:
-    """The GLB file that :func:`write` would write, as bytes."""
-    doc, blob = _build(avatar, tuple(clips))
+def to_glb_bytes(avatar: Avatar, clips=(), *, extensions: dict | None = None) -> bytes:
+    """The GLB file that :func:`write` would write, as bytes. ``extensions``: glTF
+    extension objects by name for the document's top level (e.g. ``VRMC_vrm``), listed
+    in ``extensionsUsed``; node i is joint i of ``avatar.skeleton``."""
+    doc, blob = _build(avatar, tuple(clips), extensions)
     doc.set_binary_blob(blob)
     return b"".join(doc.save_to_bytes())
 

@@ -1,0 +1,295 @@
+"""VRM 1.0 export: an avatar as a ``.vrm`` file for VRM applications.
+
+A VRM 1.0 file is a GLB with the ``VRMC_vrm`` extension: model information and usage
+licence (``meta``) and which node is which humanoid bone (``humanoid``). Its rest pose
+must be the *VRM T-pose* (the specification's tpose.md): standing straight facing +Z,
+symmetric about X = 0, the soles on Y = 0, the feet parallel to Z with the toes to +Z,
+the arms and hands stretched along +-X parallel to the ground, the shoulders relaxed.
+A scanned or rigged avatar stands in its own pose (arms hanging in an A-pose, feet
+turned out a little), so :func:`vrm_tpose` re-poses it first:
+
+- each upper arm, then forearm, then hand is turned (shortest arc, about its joint)
+  until it points along +X (left) or -X (right): the hand's direction is from the
+  wrist to the centre of the vertices the hand bone mostly moves;
+- each foot is turned about the vertical through the ankle until its toes point +Z;
+- the legs, torso, shoulders and head keep their pose;
+- the mesh follows by its own skinning weights (linear blend), and is bound again in
+  the new pose (identity rest rotations, ``inverse_bind = inv(rest_global)``), then
+  moved so that the lowest vertex is on Y = 0 and the hips are over X = Z = 0.
+
+Linear blending is what DCC tools' "apply pose as rest pose" does, and it shows where
+arms hung close to the body: raised from 50 degrees below horizontal (MakeHuman's
+A-pose) the mesh's volume grows 1.3 %; from the 62-64 degrees of the project's
+scanned and parametric people, 6.7-8.2 %, most of it a bulge at the armpits. The
+re-posing report gives the figure for every file.
+
+Animations are left out (VRM keeps motion in a separate format, VRMC_vrm_animation);
+the avatar's provenance stays in the file's extras as in any of our GLBs. The usage
+licence defaults to the VRM Public License's most restrictive settings (only the
+author may use it as an avatar, personal non-profit use, no redistribution, no
+modification): a scan of a real person should be shared only when they agree.
+
+Written here because no maintained Python library writes VRM (UniVRM is C#/Unity,
+three-vrm JavaScript); the document is built with pygltflib like every other GLB.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from motions import Skeleton, humanoid_map
+from motions.atomic import write_bytes
+from motions.ik import rotation_between
+from motions.quat import multiply, rotate, to_matrix
+
+from .avatar import Avatar
+from .measurements import area_and_volume
+from .mesh import SkinnedMesh
+
+#: The licence document VRM 1.0 requires in ``meta.licenseUrl``.
+LICENSE_URL = "https://vrm.dev/licenses/1.0/"
+SPEC_VERSION = "1.0"
+EXTENSION = "VRMC_vrm"
+
+#: Humanoid bones VRM 1.0 requires.
+REQUIRED_BONES = ("hips", "spine", "head", "leftUpperLeg", "leftLowerLeg", "leftFoot", "rightUpperLeg",
+                  "rightLowerLeg", "rightFoot", "leftUpperArm", "leftLowerArm", "leftHand",
+                  "rightUpperArm", "rightLowerArm", "rightHand")
+#: The VRM humanoid bones our canonical skeleton can have (VRM names, VRM's order).
+HUMANOID_BONES = ("hips", "spine", "chest", "upperChest", "neck", "head", "leftUpperLeg",
+                  "leftLowerLeg", "leftFoot", "leftToes", "rightUpperLeg", "rightLowerLeg", "rightFoot",
+                  "rightToes", "leftShoulder", "leftUpperArm", "leftLowerArm", "leftHand",
+                  "rightShoulder", "rightUpperArm", "rightLowerArm", "rightHand")
+
+_ENUMS = {
+    "avatar_permission": ("onlyAuthor", "onlySeparatelyLicensedPerson", "everyone"),
+    "commercial_usage": ("personalNonProfit", "personalProfit", "corporation"),
+    "credit_notation": ("required", "unnecessary"),
+    "modification": ("prohibited", "allowModification", "allowModificationRedistribution"),
+}
+
+
+class VrmError(ValueError):
+    """The avatar cannot be written as VRM (missing humanoid bones, bad meta)."""
+
+
+@dataclass(frozen=True)
+class VrmMeta:
+    """``VRMC_vrm.meta``: the model's name, authors and usage licence (VRM Public
+    License 1.0 settings; the defaults are its most restrictive)."""
+
+    name: str
+    authors: tuple[str, ...] = ("rapid-avatar",)
+    version: str | None = None
+    copyright_information: str | None = None
+    contact_information: str | None = None
+    avatar_permission: str = "onlyAuthor"
+    commercial_usage: str = "personalNonProfit"
+    credit_notation: str = "required"
+    modification: str = "prohibited"
+    allow_redistribution: bool = False
+    allow_excessively_violent_usage: bool = False
+    allow_excessively_sexual_usage: bool = False
+    allow_political_or_religious_usage: bool = False
+    allow_antisocial_or_hate_usage: bool = False
+    other_license_url: str | None = None
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise VrmError("meta.name: the model needs a name")
+        authors = (self.authors,) if isinstance(self.authors, str) else tuple(self.authors)
+        if not authors or not all(isinstance(a, str) and a.strip() for a in authors):
+            raise VrmError("meta.authors: at least one non-empty author name")
+        object.__setattr__(self, "authors", authors)
+        for key, allowed in _ENUMS.items():
+            if getattr(self, key) not in allowed:
+                raise VrmError(f"meta.{key}: {getattr(self, key)!r} is not one of {', '.join(allowed)}")
+
+    def to_json(self) -> dict:
+        """The ``meta`` object, VRM's camelCase keys, unset optional fields left out."""
+        out = {"name": self.name, "authors": list(self.authors), "licenseUrl": LICENSE_URL}
+        for key, value in self.__dict__.items():
+            if key in ("name", "authors") or value is None:
+                continue
+            parts = key.split("_")
+            out[parts[0] + "".join(p.capitalize() for p in parts[1:])] = value
+        return out
+
+
+@dataclass(frozen=True)
+class TPoseReport:
+    """What :func:`vrm_tpose` did: the turn of each re-posed bone (degrees), the shift
+    that grounded and centred the model (metres), the mesh's volume change (fraction),
+    and ``rotations``: (J, 4) each joint's world rotation from the old rest pose to the
+    T-pose (x, y, z, w), so that global rotations ``conjugate(rotations)`` on the new
+    skeleton give the old pose back."""
+
+    turns_deg: dict = field(default_factory=dict)
+    shift_m: tuple = (0.0, 0.0, 0.0)
+    volume_change: float = 0.0
+    rotations: tuple = ()
+
+
+def _bones(skeleton: Skeleton) -> dict[str, int]:
+    """{VRM bone: joint index} of the humanoid bones ``skeleton`` has."""
+    from motions.mapping import MappingError
+
+    try:
+        mapping = humanoid_map(skeleton)
+    except MappingError as exc:
+        raise VrmError(f"not a humanoid VRM can describe: {exc}") from None
+    joints = {b: skeleton.index[mapping[b]] for b in HUMANOID_BONES if b in mapping}
+    missing = [b for b in REQUIRED_BONES if b not in joints]
+    if missing:
+        raise VrmError(f"the skeleton has no {', '.join(missing)}: VRM needs every one of "
+                       f"{', '.join(REQUIRED_BONES)}")
+    return joints
+
+
+def _hand_tip(avatar: Avatar, hand: int, wrist: np.ndarray) -> np.ndarray | None:
+    """The centre of the vertices the hand bone mostly moves, or None."""
+    m = avatar.mesh
+    share = np.where(m.joints == hand, m.weights, 0.0).sum(axis=1)
+    mostly = share > 0.5
+    if mostly.sum() < 3:
+        return None
+    tip = m.vertices[mostly].astype(np.float64).mean(axis=0)
+    return tip if np.linalg.norm(tip - wrist) > 1e-4 else None
+
+
+def vrm_tpose(avatar: Avatar) -> tuple[Avatar, TPoseReport]:
+    """``avatar`` re-posed into the VRM T-pose and bound in it (see the module doc).
+    Bones that are not VRM humanoid bones (fingers, twist bones of an imported rig)
+    keep their pose relative to their parents."""
+    skel = avatar.skeleton
+    bones = _bones(skel)
+    rest = skel.rest_positions.astype(np.float64)
+    parents = skel.parents
+    j_count = skel.joint_count
+    # Per re-posed joint: the direction of its part now and the direction it must take.
+    targets: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        along = np.array([sign, 0.0, 0.0])
+        ua, la, hand = (bones[f"{side}{b}"] for b in ("UpperArm", "LowerArm", "Hand"))
+        targets[ua] = (rest[la] - rest[ua], along)
+        targets[la] = (rest[hand] - rest[la], along)
+        tip = _hand_tip(avatar, hand, rest[hand])
+        if tip is not None:
+            targets[hand] = (tip - rest[hand], along)
+        foot = bones[f"{side}Foot"]
+        toes = bones.get(f"{side}Toes")
+        if toes is not None:
+            d = rest[toes] - rest[foot]
+            targets[foot] = (d * [1.0, 0.0, 1.0], np.array([0.0, 0.0, 1.0]))
+    delta = np.tile([0.0, 0.0, 0.0, 1.0], (j_count, 1))   # world rotation of each joint's part
+    posed = rest.copy()
+    turns = {}
+    for j in range(j_count):
+        p = parents[j]
+        if p >= 0:
+            delta[j] = delta[p]
+            posed[j] = posed[p] + rotate(delta[p], rest[j] - rest[p])
+        if j in targets:
+            d, t = targets[j]
+            now = rotate(delta[j], d)
+            if np.linalg.norm(now) > 1e-9:
+                extra = rotation_between(now, t)
+                half = np.arccos(np.clip(abs(extra[3]), 0.0, 1.0))
+                turns[skel.names[j]] = round(float(np.degrees(2 * half)), 3)
+                delta[j] = multiply(extra, delta[j])
+    # Skinning matrices: about each joint's rest position, by its rotation, to its posed one.
+    m = np.tile(np.eye(4), (j_count, 1, 1))
+    r = to_matrix(delta)
+    m[:, :3, :3] = r
+    m[:, :3, 3] = posed - np.einsum("jab,jb->ja", r, rest)
+    mesh = avatar.mesh
+    blend = np.einsum("vk,vkij->vij", mesh.weights.astype(np.float64), m[mesh.joints.astype(np.intp)])
+    v = np.einsum("vij,vj->vi", blend[:, :3, :3], mesh.vertices.astype(np.float64)) + blend[:, :3, 3]
+    n = np.einsum("vij,vj->vi", blend[:, :3, :3], mesh.vertex_normals.astype(np.float64))
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    hips = posed[bones["hips"]]
+    shift = np.array([-hips[0], -v[:, 1].min(), -hips[2]])
+    v += shift
+    posed += shift
+    new_skel = Skeleton.from_positions(skel.names, skel.parents, posed)
+    new_mesh = SkinnedMesh(v.astype(np.float32), mesh.faces, mesh.joints, mesh.weights,
+                           np.linalg.inv(new_skel.rest_global), normals=n.astype(np.float32),
+                           colors=mesh.colors, uv=mesh.uv, texture=mesh.texture, base_color=mesh.base_color)
+    vol0 = area_and_volume(mesh.vertices, mesh.faces)[1]
+    vol1 = area_and_volume(new_mesh.vertices, new_mesh.faces)[1]
+    report = TPoseReport(turns, tuple(float(x) for x in shift), float(vol1 / vol0 - 1.0) if vol0 else 0.0,
+                         tuple(tuple(float(x) for x in q) for q in delta))
+    return Avatar(new_mesh, new_skel, dict(avatar.meta)), report
+
+
+def tpose_deviations(avatar: Avatar) -> dict[str, float]:
+    """How far ``avatar``'s rest pose is from the VRM T-pose: per arm segment and foot
+    the angle (degrees) from its axis; the lowest vertex's height and the hips' offset
+    from X = Z = 0 (metres)."""
+    bones = _bones(avatar.skeleton)
+    pos = avatar.skeleton.rest_positions.astype(np.float64)
+
+    def angle(d, t):
+        d = np.asarray(d, np.float64)
+        return float(np.degrees(np.arccos(np.clip(d @ t / max(np.linalg.norm(d), 1e-12), -1, 1))))
+
+    out = {}
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        along = np.array([sign, 0.0, 0.0])
+        ua, la, hand = (bones[f"{side}{b}"] for b in ("UpperArm", "LowerArm", "Hand"))
+        out[f"{side}UpperArm"] = angle(pos[la] - pos[ua], along)
+        out[f"{side}LowerArm"] = angle(pos[hand] - pos[la], along)
+        tip = _hand_tip(avatar, hand, pos[hand])
+        if tip is not None:
+            out[f"{side}Hand"] = angle(tip - pos[hand], along)
+        toes = bones.get(f"{side}Toes")
+        if toes is not None:
+            toe_line = (pos[toes] - pos[bones[f"{side}Foot"]]) * [1.0, 0.0, 1.0]
+            out[f"{side}Foot"] = angle(toe_line, np.array([0.0, 0.0, 1.0]))
+    out["ground_m"] = float(avatar.mesh.vertices[:, 1].min())
+    hips = pos[bones["hips"]]
+    out["hips_offset_m"] = float(np.hypot(hips[0], hips[2]))
+    return out
+
+
+def vrm_extension(avatar: Avatar, meta: VrmMeta) -> dict:
+    """The ``VRMC_vrm`` object for ``avatar`` as :mod:`avatars.gltf` writes it (node i
+    is joint i)."""
+    bones = _bones(avatar.skeleton)
+    return {"specVersion": SPEC_VERSION, "meta": meta.to_json(),
+            "humanoid": {"humanBones": {b: {"node": int(j)} for b, j in bones.items()}}}
+
+
+def to_vrm_bytes(avatar: Avatar, meta: VrmMeta | None = None, *, tpose: bool = True
+                 ) -> tuple[bytes, TPoseReport | None]:
+    """The ``.vrm`` file of ``avatar`` and the report of its re-posing (by
+    :func:`vrm_tpose`; with ``tpose=False`` the avatar must already be in the T-pose and
+    the report is None). ``meta`` defaults to the avatar's display name or subject."""
+    from . import gltf
+
+    if not isinstance(avatar, Avatar):
+        raise TypeError(f"avatar: expected an avatars.Avatar, got {type(avatar).__name__}")
+    if meta is None:
+        meta = VrmMeta(name=str(avatar.meta.get("display_name") or avatar.meta.get("subject") or "avatar"))
+    report = None
+    if tpose:
+        avatar, report = vrm_tpose(avatar)
+    data = gltf.to_glb_bytes(avatar, (), extensions={EXTENSION: vrm_extension(avatar, meta)})
+    return data, report
+
+
+def write_vrm(path, avatar: Avatar, meta: VrmMeta | None = None, *, tpose: bool = True
+              ) -> tuple[Path, TPoseReport | None]:
+    """Write ``avatar`` as a VRM 1.0 file (in one rename: never half-written); returns
+    the path and the re-posing report (:func:`to_vrm_bytes`)."""
+    path = Path(path)
+    data, report = to_vrm_bytes(avatar, meta, tpose=tpose)
+    write_bytes(path, data)
+    return path, report
+
+
+__all__ = ["EXTENSION", "HUMANOID_BONES", "LICENSE_URL", "REQUIRED_BONES", "TPoseReport", "VrmError",
+           "VrmMeta", "tpose_deviations", "to_vrm_bytes", "vrm_extension", "vrm_tpose", "write_vrm"]

@@ -1,0 +1,127 @@
+"""VRM 1.0 export: the VRMC_vrm document, the VRM T-pose, the command line."""
+
+from __future__ import annotations
+
+import json
+import struct
+
+import numpy as np
+import pytest
+import trimesh
+
+from avatar_cli.main import main
+from avatars import gltf
+from avatars.synthetic import tube_avatar
+from avatars.vrm import LICENSE_URL, REQUIRED_BONES, VrmError, VrmMeta, tpose_deviations, vrm_tpose, write_vrm
+from capture.rigging import makehuman_truth as mt
+from capture.rigging import rig_mesh
+from capture.subjects import HumanShape, MeshingSettings, parametric_human
+
+
+@pytest.fixture(scope="module")
+def rigged():
+    """The parametric human (arms hanging 64 degrees below horizontal) rigged."""
+    human = parametric_human(HumanShape(), MeshingSettings(voxel=0.014))
+    avatar, _ = rig_mesh(human.vertices, human.faces)
+    return avatar
+
+
+def _json_chunk(path) -> dict:
+    data = path.read_bytes()
+    assert data[:4] == b"glTF"
+    length, kind = struct.unpack("<II", data[12:20])
+    assert kind == 0x4E4F534A                                   # "JSON"
+    return json.loads(data[20:20 + length])
+
+
+def test_vrm_document(rigged, tmp_path, gltf_validator):
+    path, report = write_vrm(tmp_path / "ana.vrm", rigged, VrmMeta(name="Ana", authors=("Ana B.",)))
+    gltf_validator(path)                         # VRMC_vrm itself is only listed (an info)
+    doc = _json_chunk(path)
+    assert doc["extensionsUsed"] == ["VRMC_vrm"] and "animations" not in doc
+    vrm = doc["extensions"]["VRMC_vrm"]
+    assert vrm["specVersion"] == "1.0"
+    meta = vrm["meta"]
+    assert (meta["name"], meta["authors"], meta["licenseUrl"]) == ("Ana", ["Ana B."], LICENSE_URL)
+    # The VRM Public License's most restrictive settings unless told otherwise.
+    assert meta["avatarPermission"] == "onlyAuthor" and meta["commercialUsage"] == "personalNonProfit"
+    assert meta["allowRedistribution"] is False and meta["modification"] == "prohibited"
+    bones = vrm["humanoid"]["humanBones"]
+    assert set(REQUIRED_BONES) <= set(bones)
+    nodes = [bones[b]["node"] for b in bones]
+    assert len(set(nodes)) == len(nodes)
+    assert all(doc["nodes"][bones[b]["node"]]["name"] == b for b in bones)   # canonical names
+    # Positive uniform scale on every node (none at all here).
+    assert all("scale" not in n and "matrix" not in n for n in doc["nodes"])
+    assert report.turns_deg["leftUpperArm"] > 40
+
+
+def test_the_vrm_t_pose(rigged, tmp_path):
+    before = tpose_deviations(rigged)
+    assert before["leftUpperArm"] > 40 and before["rightUpperArm"] > 40
+    posed, report = vrm_tpose(rigged)
+    after = tpose_deviations(posed)
+    for side in ("left", "right"):
+        # Arms along +-X, parallel to the ground; the hands too (their vertices follow by
+        # blending, so their centre turns a little less than the bone); toes along +Z.
+        assert after[f"{side}UpperArm"] < 0.01 and after[f"{side}LowerArm"] < 0.01
+        assert after[f"{side}Hand"] < 2.0 and after[f"{side}Foot"] < 0.01
+    assert abs(after["ground_m"]) < 1e-6 and after["hips_offset_m"] < 1e-6
+    # Re-posed by rotations about the joints: every bone keeps its length; bound in the
+    # new pose, the rest pose shows the stored vertices.
+    assert np.allclose(posed.skeleton.bone_lengths, rigged.skeleton.bone_lengths, atol=1e-6)
+    assert posed.bind_error() < 1e-5
+    # The legs, torso and head do not move (besides the grounding shift).
+    shift = np.asarray(report.shift_m)
+    for j in ("hips", "spine", "chest", "neck", "head", "leftLowerLeg", "rightFoot"):
+        i = rigged.skeleton.index[j]
+        assert np.allclose(posed.skeleton.rest_positions[i], rigged.skeleton.rest_positions[i] + shift,
+                           atol=1e-6), j
+    # What linear blending does to arms raised 64 degrees (module doc): a bulge at the
+    # armpits of a few per cent of the volume, reported.
+    assert 0.0 < report.volume_change < 0.10
+    back, _ = gltf.read(write_vrm(tmp_path / "t.vrm", rigged)[0])
+    assert np.allclose(back.mesh.vertices, posed.mesh.vertices, atol=1e-5)
+
+
+def test_makehuman_a_pose_to_vrm(shared_data):
+    body = mt.truth_body(root=shared_data / "makehuman")
+    avatar, _ = rig_mesh(body.vertices, body.faces)
+    posed, report = vrm_tpose(avatar)
+    assert 45 < report.turns_deg["leftUpperArm"] < 55          # MakeHuman's arms hang at ~50 degrees
+    assert abs(report.volume_change) < 0.02
+
+
+def test_vrm_needs_a_humanoid_and_a_meta():
+    with pytest.raises(VrmError, match="humanoid"):
+        write_vrm("never.vrm", tube_avatar(joints=3))
+    with pytest.raises(VrmError, match="name"):
+        VrmMeta(name=" ")
+    with pytest.raises(VrmError, match="authors"):
+        VrmMeta(name="x", authors=())
+    with pytest.raises(VrmError, match="commercial_usage"):
+        VrmMeta(name="x", commercial_usage="free")
+    assert VrmMeta(name="x", authors="one").authors == ("one",)
+
+
+def test_vrm_from_the_command_line(rigged, tmp_path, capsys, gltf_validator):
+    mesh = tmp_path / "ana.ply"
+    trimesh.Trimesh(rigged.mesh.vertices, rigged.mesh.faces, process=False).export(mesh)
+    out = tmp_path / "ana.vrm"
+    assert main(["rig", str(mesh), "-o", str(out), "--motions"]) == 2
+    assert "holds no animations" in capsys.readouterr().err and not out.exists()
+    assert main(["rig", str(mesh), "-o", str(out), "--author", "Ana B.", "--author", "Studio"]) == 0
+    assert "VRM T-pose: turned leftUpperArm" in capsys.readouterr().err
+    gltf_validator(out)
+    meta = _json_chunk(out)["extensions"]["VRMC_vrm"]["meta"]
+    assert meta["name"] == "ana" and meta["authors"] == ["Ana B.", "Studio"]
+    # From the library: a capture exported as VRM, named by its subject.
+    lib = tmp_path / "lib"
+    glb = tmp_path / "ana.glb"
+    assert main(["rig", str(mesh), "-o", str(glb)]) == 0
+    assert main(["library", "add", str(glb), "--subject", "ana", "--name", "Ana B", "--library", str(lib)]) == 0
+    vrm = tmp_path / "from-library.vrm"
+    assert main(["library", "export", "ana", str(vrm), "--library", str(lib)]) == 0
+    meta = _json_chunk(vrm)["extensions"]["VRMC_vrm"]["meta"]
+    assert meta["name"] == "Ana B" and meta["authors"] == ["rapid-avatar"]
+    gltf_validator(vrm)
