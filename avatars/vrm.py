@@ -20,8 +20,11 @@ turned out a little), so :func:`vrm_tpose` re-poses it first:
 Linear blending is what DCC tools' "apply pose as rest pose" does, and it shows where
 arms hung close to the body: raised from 50 degrees below horizontal (MakeHuman's
 A-pose) the mesh's volume grows 1.3 %; from the 62-64 degrees of the project's
-scanned and parametric people, 6.7-8.2 %, most of it a bulge at the armpits. The
-re-posing report gives the figure for every file.
+scanned and parametric people, 6.7-8.2 % (10.8 % for the demo's reduced captures):
+the flank just under each armpit is mostly the upper arm's in the rig's weights, and
+rises with it. Weights that part flank from arm there, or a re-posing that keeps
+surfaces rigid (as-rigid-as-possible), would do better. The re-posing report gives
+the figure for every file.
 
 Animations are left out (VRM keeps motion in a separate format, VRMC_vrm_animation);
 the avatar's provenance stays in the file's extras as in any of our GLBs. The usage
