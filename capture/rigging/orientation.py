@@ -97,13 +97,6 @@ def axis_vector(name: str) -> np.ndarray:
     return sign * np.eye(3)[("x", "y", "z").index(key)]
 
 
-def axis_name(vector) -> str:
-    """The name of the coordinate axis nearest ``vector``."""
-    v = np.asarray(vector, np.float64)
-    k = int(np.argmax(np.abs(v)))
-    return ("-" if v[k] < 0 else "") + "xyz"[k]
-
-
 @dataclass(frozen=True)
 class Feet:
     """The pair of feet found at the bottom of a mesh along an up axis.
@@ -179,16 +172,17 @@ def _across(u: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(u, e1)])
 
 
-def _largest_piece(q: np.ndarray) -> float:
-    """Area (cells of :data:`CELL`) of the largest connected piece that 2-D points fill."""
-    if len(q) == 0:
-        return 0.0
-    cell = np.floor((q - q.min(axis=0)) / CELL).astype(np.int64)
+def _pieces(q: np.ndarray):
+    """The connected pieces that 2-D points ``q`` (N, 2) fill on a grid of :data:`CELL`
+    (one-cell gaps between samples of one surface closed): (labels grid, areas (n,)
+    (fractions of the extent squared), each point's cell (N, 2), the grid's origin (2,))."""
+    origin = q.min(axis=0)
+    cell = np.floor((q - origin) / CELL).astype(np.int64)
     grid = np.zeros(tuple(cell.max(axis=0) + 1), bool)
     grid[cell[:, 0], cell[:, 1]] = True
     grid = ndimage.binary_closing(np.pad(grid, 2), iterations=1)[2:-2, 2:-2]
     labels, n = ndimage.label(grid, structure=np.ones((3, 3), bool))
-    return float(np.bincount(labels.ravel())[1:].max() * CELL ** 2) if n else 0.0
+    return labels, np.bincount(labels.ravel(), minlength=n + 1)[1:] * CELL ** 2, cell, origin
 
 
 def floor_top(points: np.ndarray, up: str) -> float | None:
@@ -221,7 +215,7 @@ def floor_top(points: np.ndarray, up: str) -> float | None:
         if len(sel):
             area[k] = len(np.unique(np.floor(sel / CELL).astype(np.int64), axis=0)) * CELL ** 2
     base = area[:2].max()
-    if base < MIN_FLOOR_AREA or _largest_piece(q[k_of < 2]) < MIN_FLOOR_AREA:
+    if base < MIN_FLOOR_AREA or _pieces(q[k_of < 2])[1].max(initial=0.0) < MIN_FLOOR_AREA:
         return None     # a figure's two soles are two pieces, each well under a floor's area
     for k in range(1, n_slices - FLOOR_STAY):
         if area[k:k + FLOOR_STAY].max() <= FLOOR_DROP * base:
@@ -259,16 +253,10 @@ def find_feet(points: np.ndarray, up: str) -> Feet | None:
     q = points @ basis.T / extent                              # (N, 2) across, in extents
     low = h < h.min() + SOLE_SLAB * extent
     q_low = q[low]
-    origin = q_low.min(axis=0)
-    cell = np.floor((q_low - origin) / CELL).astype(np.int64)
-    grid = np.zeros(tuple(cell.max(axis=0) + 1), bool)
-    grid[cell[:, 0], cell[:, 1]] = True
-    # Close one-cell gaps between samples of one sole.
-    grid = ndimage.binary_closing(np.pad(grid, 2), iterations=1)[2:-2, 2:-2]
-    labels, n = ndimage.label(grid, structure=np.ones((3, 3), bool))
+    labels, areas, cell, origin = _pieces(q_low)
+    n = len(areas)
     if n < 2:
         return None
-    areas = np.bincount(labels.ravel(), minlength=n + 1)[1:] * CELL ** 2
     order = np.argsort(-areas)
     big, small = areas[order[0]], areas[order[1]]
     third = areas[order[2]] if n > 2 else 0.0
@@ -278,7 +266,7 @@ def find_feet(points: np.ndarray, up: str) -> Feet | None:
     shin = (h > h.min() + SHIN_BAND[0] * extent) & (h < h.min() + SHIN_BAND[1] * extent)
     q_shin = q[shin]
     shin_cell = np.floor((q_shin - origin) / CELL).astype(np.int64)
-    inside = (shin_cell >= 0).all(axis=1) & (shin_cell < np.array(grid.shape)).all(axis=1)
+    inside = (shin_cell >= 0).all(axis=1) & (shin_cell < np.array(labels.shape)).all(axis=1)
     low_label = labels[cell[:, 0], cell[:, 1]]
     leads = []
     for k in order[:2]:
@@ -392,5 +380,5 @@ def resolve_units(height: float, units: str = "auto") -> tuple[str, float]:
                    f"units (--units {' or --units '.join(fits)})")
 
 
-__all__ = ["AXIS_NAMES", "Feet", "Orientation", "UNITS", "axis_name", "axis_vector", "find_feet", "floor_top",
+__all__ = ["AXIS_NAMES", "Feet", "Orientation", "UNITS", "axis_vector", "find_feet", "floor_top",
            "resolve_orientation", "resolve_units", "surface_samples"]
