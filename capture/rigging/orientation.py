@@ -81,6 +81,8 @@ MIN_FLOOR_AREA = 0.02
 FLOOR_DROP = 0.4
 FLOOR_MARGIN = 0.0015
 FLOOR_WIDER = 2.5
+#: A floor piece's least area, as a fraction of the height squared (two soles: ~1.6 %).
+FLOOR_PIECE_AREA = 0.01
 #: ``front="auto"``: the feet's direction within ~37 degrees of an axis.
 MIN_AUTO_FRONT_COS = 0.8
 #: A given front axis is refused when the feet point more than 60 degrees from it.
@@ -241,6 +243,33 @@ def floor_top(points: np.ndarray, up: str) -> float | None:
     return top + FLOOR_MARGIN * extent
 
 
+def floor_faces(vertices, faces, up: str, top: float) -> np.ndarray:
+    """(F,) bool: the triangles of the floor or base under the feet, for a floor whose
+    top is at height ``top`` along ``up`` (:func:`floor_top`): the pieces of surface
+    lying wholly below it (pieces joined by shared vertices) with an area of at least
+    1 % of the height squared. The flat bottom of a sole standing on a separate floor
+    is a smaller piece, and stays."""
+    from scipy import sparse
+    from scipy.sparse.csgraph import connected_components
+
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    h = v @ axis_vector(up)
+    low = np.flatnonzero((h[f] <= top).all(axis=1))
+    drop = np.zeros(len(f), bool)
+    if len(low) == 0:
+        return drop
+    fl = f[low]
+    incidence = sparse.csr_matrix((np.ones(fl.size), (np.repeat(np.arange(len(low)), 3), fl.ravel())),
+                                  shape=(len(low), len(v)))
+    _, label = connected_components(incidence @ incidence.T, directed=False)
+    t = v[fl]
+    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
+    height = float(np.ptp(h[np.unique(f)]))
+    drop[low[np.bincount(label, weights=area)[label] >= FLOOR_PIECE_AREA * height ** 2]] = True
+    return drop
+
+
 def find_feet(points: np.ndarray, up: str) -> Feet | None:
     """The pair of feet at the bottom of ``points`` (surface samples) along axis
     ``up``, or None (see the module docstring for the rule)."""
@@ -380,5 +409,5 @@ def resolve_units(height: float, units: str = "auto") -> tuple[str, float]:
                    f"units (--units {' or --units '.join(fits)})")
 
 
-__all__ = ["AXIS_NAMES", "Feet", "Orientation", "UNITS", "axis_vector", "find_feet", "floor_top",
-           "resolve_orientation", "resolve_units", "surface_samples"]
+__all__ = ["AXIS_NAMES", "Feet", "Orientation", "UNITS", "axis_vector", "find_feet", "floor_faces",
+           "floor_top", "resolve_orientation", "resolve_units", "surface_samples"]

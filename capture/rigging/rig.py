@@ -27,13 +27,10 @@ import numpy as np
 from avatars import Avatar, SkinnedMesh
 from motions.humanoid import CANONICAL_BONES
 
-from .orientation import UNIT_NAMES, Orientation, axis_vector, resolve_orientation, resolve_units
+from .orientation import UNIT_NAMES, Orientation, axis_vector, floor_faces, resolve_orientation, resolve_units
 from .skeleton_fit import NAMES, PARENTS, FitSettings, RigError, SkeletonFit, fit_skeleton
 from .voxels import VoxelGrid, VoxelSettings, voxelize
 from .weights import WeightSettings, compute_weights, skeleton_bones
-
-#: A floor piece's least area, as a fraction of the height squared (two soles: ~1.6 %).
-FLOOR_PIECE_AREA = 0.01
 
 
 def frame_rotation(up: str = "y", front: str = "z") -> np.ndarray:
@@ -171,28 +168,10 @@ def load_mesh(path) -> _Input:
     return _Input(v, f, None, colors, uv, texture, source=path.name)
 
 
-def _without_floor(src: _Input, up: np.ndarray, top: float) -> tuple[_Input, int]:
-    """``src`` without the floor or base under the feet: the pieces of surface lying
-    wholly below height ``top`` along ``up`` (pieces joined by shared vertices) whose
-    area is at least 1 % of the height squared, and the vertices only they used. The
-    flat bottom of a sole standing on a separate floor is a smaller piece, and stays."""
-    from scipy import sparse
-    from scipy.sparse.csgraph import connected_components
-
-    h = src.vertices @ up
-    low = np.flatnonzero((h[src.faces] <= top).all(axis=1))
-    if len(low) == 0:
-        return src, 0
-    fl = src.faces[low]
-    incidence = sparse.csr_matrix((np.ones(fl.size), (np.repeat(np.arange(len(low)), 3), fl.ravel())),
-                                  shape=(len(low), len(src.vertices)))
-    _, label = connected_components(incidence @ incidence.T, directed=False)
-    t = src.vertices[fl]
-    area = 0.5 * np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1)
-    piece_area = np.bincount(label, weights=area)
-    height = float(np.ptp(h[np.unique(src.faces)]))
-    drop = np.zeros(len(src.faces), bool)
-    drop[low[piece_area[label] >= FLOOR_PIECE_AREA * height ** 2]] = True
+def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
+    """``src`` without the floor or base under the feet (:func:`floor_faces`) and the
+    vertices only it used; and how many triangles went."""
+    drop = floor_faces(src.vertices, src.faces, up, top)
     if not drop.any():
         return src, 0
     if drop.all():
@@ -283,9 +262,9 @@ def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: d
             raise RigError("vertices: some vertices of the triangles are not finite (NaN or inf)")
         orient: Orientation = st.run("orient", resolve_orientation, src.vertices, f,
                                      settings.up, settings.front)
-        floor_faces = 0
+        floor_count = 0
         if orient.floor is not None:
-            src, floor_faces = _without_floor(src, axis_vector(orient.up), orient.floor)
+            src, floor_count = _without_floor(src, orient.up, orient.floor)
             f = src.faces
         R = frame_rotation(orient.up, orient.front)
         v = src.vertices @ R.T
@@ -307,7 +286,7 @@ def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: d
         voxel_size=float(grid.size), voxel_count=grid.count, weights_method=settings.weights.method,
         rotation=R.tolist(), landmarks=dict(fit.landmarks), settings=settings.to_json(),
         scale=scale, units=units, up=orient.up, front=orient.front, orientation=orient.to_json(),
-        floor_faces_removed=floor_faces)
+        floor_faces_removed=floor_count)
     rig_meta = {"method": "depth-carved voxels, anatomical skeleton fit, "
                           f"{settings.weights.method} weights",
                 "confidence": report.confidence, "timings_s": report.timings,
