@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from capture.reconstruct import ReconstructSettings, reconstruct  # noqa: E402
 from capture.recording import Recording  # noqa: E402
 from capture.session import ensure_simulated_session, ground_truth  # noqa: E402
-from capture.surface import surface_distance  # noqa: E402
+from capture.surface import open3d_mesh, surface_distance  # noqa: E402
 
 GOAL_MEAN_MM, GOAL_P95_MM = 3.0, 10.0
 SAMPLES = 60000
@@ -61,10 +61,7 @@ def region_errors(vertices, faces, true_vertices, true_faces, regions, alignment
     :func:`surface_distance` draws (same seed and count), after its ``alignment``."""
     import open3d as o3d
 
-    rec = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                    o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
-    tru = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(true_vertices, np.float64)),
-                                    o3d.utility.Vector3iVector(np.asarray(true_faces, np.int32)))
+    rec, tru = open3d_mesh(vertices, faces), open3d_mesh(true_vertices, true_faces)
     o3d.utility.random.seed(seed)
     m = np.asarray(alignment)
     p = np.asarray(rec.sample_points_uniformly(SAMPLES).points) @ m[:3, :3].T + m[:3, 3]

@@ -850,6 +850,14 @@ def _blend_colours(v: np.ndarray, vn: np.ndarray, views: list[ViewPoints], s: Su
 # --------------------------------------------------------------------------- evaluation
 
 
+def open3d_mesh(vertices, faces):
+    """An ``open3d.geometry.TriangleMesh`` of (V, 3) vertices and (F, 3) faces."""
+    import open3d as o3d
+
+    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
+                                     o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
+
+
 def surface_distance(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.ndarray,
                      true_faces: np.ndarray, *, align: bool = True, samples: int = 200000,
                      icp_distance: float = 0.02, seed: int = 0) -> dict:
@@ -860,10 +868,7 @@ def surface_distance(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.
     Returns mean, median, p95, max, the alignment (4x4) and its rotation / translation."""
     import open3d as o3d
 
-    rec = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(vertices, np.float64)),
-                                    o3d.utility.Vector3iVector(np.asarray(faces, np.int32)))
-    tru = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(true_vertices, np.float64)),
-                                    o3d.utility.Vector3iVector(np.asarray(true_faces, np.int32)))
+    rec, tru = open3d_mesh(vertices, faces), open3d_mesh(true_vertices, true_faces)
     o3d.utility.random.seed(seed)
     sample = rec.sample_points_uniformly(samples)
     m = np.eye(4)
