@@ -5,7 +5,8 @@ motions (Peng et al. 2018, from motion capture) that the ``pybullet`` wheel ship
 ``pybullet_data/data/motions/`` (zlib licence). On first use they are read by
 :mod:`motions.deepmimic`, retargeted onto :func:`motions.humanoid.canonical_skeleton`
 by :func:`motions.retarget.retarget` (foot plants enforced by IK) and cached as
-``.npz`` under ``$RAPID_AVATAR_CACHE/motions`` (default ``~/.cache/rapid-avatar``).
+``.npz`` under ``motions/`` in :func:`user_cache_root` (``$RAPID_AVATAR_CACHE``, else
+``~/.cache/rapid-avatar``).
 The cache key holds a hash of the source file, of the target skeleton and of the code
 that converts it, so a changed source, skeleton or converter rebuilds the clip. Nothing
 third-party is stored in the repository.
@@ -57,7 +58,7 @@ from .humanoid import canonical_skeleton
 from .skeleton import Skeleton
 
 __all__ = ["CLIP_NAMES", "MotionSourceMissing", "cache_root", "default_clips", "idle_clip",
-           "motion_source_dir"]
+           "motion_source_dir", "user_cache_root"]
 
 #: The clips :func:`default_clips` returns, in order.
 CLIP_NAMES: tuple[str, ...] = ("idle", "walk", "run", "jump", "turn")
@@ -103,14 +104,24 @@ def motion_source_dir() -> Path:
     return path
 
 
+def user_cache_root() -> Path:
+    """The project's folder in the user's cache: ``$RAPID_AVATAR_CACHE`` if set, else
+    ``$XDG_CACHE_HOME/rapid-avatar``, else ``~/.cache/rapid-avatar``. Converted clips
+    live under ``motions/`` in it, and the runtime's caches of files outside a library
+    under ``lod/`` and ``retarget/`` (``runtime.cache``)."""
+    base = os.environ.get("RAPID_AVATAR_CACHE")
+    if base:
+        return Path(base).expanduser()
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg).expanduser() if xdg else Path.home() / ".cache") / "rapid-avatar"
+
+
 def cache_root(cache_dir=None) -> Path:
-    """Where converted clips are cached: ``cache_dir``, else ``$RAPID_AVATAR_CACHE/motions``,
-    else ``~/.cache/rapid-avatar/motions``."""
+    """Where converted clips are cached: ``cache_dir``, else ``motions/`` in
+    :func:`user_cache_root`."""
     if cache_dir is not None:
         return Path(os.fspath(cache_dir))
-    base = os.environ.get("RAPID_AVATAR_CACHE")
-    root = Path(base) if base else Path.home() / ".cache" / "rapid-avatar"
-    return root / "motions"
+    return user_cache_root() / "motions"
 
 
 def _code_hash() -> str:

@@ -178,9 +178,11 @@ def mesh_hash(mesh: SkinnedMesh) -> str:
 
 
 def cache_folder(near) -> Path:
-    """The ``lod/`` folder next to a file (e.g. a capture's avatar.glb) or inside a folder."""
-    p = Path(near)
-    return (p if p.is_dir() else p.parent) / "lod"
+    """The ``lod/`` cache folder for a file or a folder (:func:`runtime.cache.cache_folder`:
+    inside a library capture next to its avatar.glb, otherwise the user's cache)."""
+    from .cache import cache_folder as folder_for
+
+    return folder_for(near, "lod")
 
 
 def _level_path(folder: Path, digest: str, ratio: float, agg: float) -> Path:
@@ -215,9 +217,9 @@ def build_lods(mesh: SkinnedMesh, settings: LodSettings = LodSettings(), cache=N
 
     Each level is decimated from the smallest earlier level with at least 8 times its
     triangles (fast on big scans); skinning and appearance always come from ``mesh``.
-    cache: None (compute every time), or a path: a capture file such as
-    ``.../avatar.glb`` or a folder; levels are read from / written to
-    :func:`cache_folder` of it. Shows progress for big meshes.
+    cache: None (compute every time), or a path: the avatar file the mesh came from
+    (a capture's ``avatar.glb``, any GLB) or a folder; levels are read from / written
+    to :func:`cache_folder` of it. Shows progress for big meshes.
     """
     from tqdm import tqdm
 

@@ -11,9 +11,10 @@ from glTF files, with the default clips retargeted onto each avatar once.
   :func:`load_gltf_kind` for rigged glTF files (e.g. Khronos' CesiumMan), which can
   join a library crowd with :meth:`Population.add`.
 - Retargeting is cached (:class:`RetargetCache`): in memory for the process, and on
-  disk as ``retarget/<key>.npz`` next to the avatar file (inside the capture folder,
-  like the LOD cache), keyed by the avatar's skeleton, the source clips and the
-  retargeting code; :attr:`RetargetCache.computed` counts real retargets.
+  disk as ``retarget/<key>.npz`` (:func:`runtime.cache.cache_folder`: inside a library
+  capture's folder, like the LOD cache, and in the user's cache for any other file),
+  keyed by the avatar's skeleton, the source clips and the retargeting code;
+  :attr:`RetargetCache.computed` counts real retargets.
 - Avatars that face +X or another way in their rest pose (CesiumMan faces +X) are
   turned to face +Z first (:func:`face_forward`), the convention every clip assumes.
 
@@ -174,7 +175,9 @@ class RetargetCache:
             return hit
         path = None
         if self.disk and near is not None:
-            path = Path(near).parent / "retarget" / f"{key}.npz"
+            from .cache import cache_folder
+
+            path = cache_folder(near, "retarget") / f"{key}.npz"
             out = self._load(path, avatar, clips)
             if out is not None:
                 self.disk_hits += 1

@@ -120,9 +120,10 @@ def test_decimated_silhouette_close_to_full_at_its_distance(renderer, request, w
 
 def test_cache_is_written_once_and_reused(tmp_path):
     av = tube_avatar(rings=30, segments=16, joints=3)
-    glb = tmp_path / "capture" / "avatar.glb"
+    glb = tmp_path / "capture" / "avatar.glb"          # a library capture: cached beside it
     glb.parent.mkdir()
     glb.write_bytes(b"stand-in")
+    (glb.parent / "capture.json").write_text("{}")
     before = lod.STATS.decimations
     first = build_lods(av.mesh, cache=glb)
     n = len(LodSettings().ratios_for(av.mesh.face_count)) - 1
@@ -143,6 +144,23 @@ def test_cache_is_written_once_and_reused(tmp_path):
     build_lods(other.mesh, cache=glb.parent)
     assert len(list((tmp_path / "capture" / "lod").glob("*.npz"))) == 2 * n
     assert lod.STATS.decimations == before + 2 * n
+
+
+def test_other_files_are_cached_in_the_user_cache(tmp_path, monkeypatch):
+    # Not a library capture (no capture.json beside it): nothing is written next to it.
+    monkeypatch.setenv("RAPID_AVATAR_CACHE", str(tmp_path / "cache"))
+    av = tube_avatar(rings=24, segments=12, joints=2)
+    glb = tmp_path / "downloads" / "guest.glb"
+    glb.parent.mkdir()
+    glb.write_bytes(b"stand-in")
+    before = lod.STATS.decimations
+    build_lods(av.mesh, cache=glb)
+    n = lod.STATS.decimations - before
+    assert n >= 1
+    assert [p.name for p in glb.parent.iterdir()] == ["guest.glb"]
+    assert len(list((tmp_path / "cache" / "lod").glob("*.npz"))) == n
+    build_lods(av.mesh, cache=glb)
+    assert lod.STATS.decimations == before + n, "the second call must read the user cache"
 
 
 def test_corrupt_cache_file_is_named(tmp_path):

@@ -99,6 +99,26 @@ def test_gltf_guests_join(library, shared_data):
     assert sum(len(d["near"]) for d in scene.draw_data) == 8
 
 
+def test_files_outside_a_library_are_cached_in_the_user_cache(shared_data, tmp_path, monkeypatch):
+    # A GLB's folder may be read-only or someone else's (the test data): the retargeted
+    # clips go to the user's cache, never beside the file, and a second process reads them.
+    monkeypatch.setenv("RAPID_AVATAR_CACHE", str(tmp_path / "cache"))
+    folder = tmp_path / "downloads"
+    folder.mkdir()
+    glb = folder / "CesiumMan.glb"
+    glb.write_bytes((shared_data / "gltf" / "CesiumMan.glb").read_bytes())
+    first = RetargetCache()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        load_gltf_kind(glb, cache=first)
+        assert first.computed == 1
+        assert sorted(p.name for p in folder.iterdir()) == ["CesiumMan.glb"]
+        assert len(list((tmp_path / "cache" / "retarget").glob("*.npz"))) == 1
+        second = RetargetCache()
+        load_gltf_kind(glb, cache=second)
+    assert second.computed == 0 and second.disk_hits == 1
+
+
 def test_face_forward_turns_an_avatar():
     av = mannequin_avatar()
     from motions import quat
