@@ -13,7 +13,7 @@ the parametric human of 81K triangles: 20-31 s as one mesh, subdivided to 324K:
 125 s, and a 328K-triangle sphere crashed it), so the mesh is cut into spatially
 compact pieces of about ``piece_faces`` triangles (consecutive in the Morton order of
 the triangle centroids) which xatlas charts separately and packs into the one atlas:
-2.7 s at 81K triangles, 5.4 s at 324K (``benchmarks/bench_texture.py``). The cuts
+2.1 s at 81K triangles, 4.6 s at 324K (``benchmarks/bench_texture.py``). The cuts
 become chart borders like any other.
 
 Rasterising: written here (xatlas rasterises no attributes, and a GL context is not
@@ -30,7 +30,9 @@ vertex they came from, so shading shows no seams.
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -151,6 +153,7 @@ def uv_atlas(vertices: np.ndarray, faces: np.ndarray, settings: BakeSettings = B
     chart_options = xatlas.ChartOptions()
     chart_options.max_iterations = 1
     pack = xatlas.PackOptions()
+    pack.rotate_charts = False       # 0.5 s less at 81K triangles, the same utilisation
     # Packed at most PACK_RESOLUTION texels across, the layout scaled up to the size.
     resolution = min(settings.size, PACK_RESOLUTION)
     pack.resolution = resolution
@@ -265,7 +268,9 @@ def rasterize_colors(uv: np.ndarray, faces: np.ndarray, colors: np.ndarray, widt
     for group in np.split(order, bounds):
         per = max(1, CANDIDATES // int(dims[group[0]].prod()))    # bounded temporaries
         groups.extend(group[k:k + per] for k in range(0, len(group), per))
-    for group in groups:
+
+    def hits(group):
+        # Texels near the group's triangles, their blended colours and whether inside.
         nx, ny = dims[group[0]]
         X = (lo[group, 0, None] + np.arange(nx))[:, None, :] + 0.5       # (T, 1, nx)
         Y = (lo[group, 1, None] + np.arange(ny))[:, :, None] + 0.5       # (T, ny, 1)
@@ -274,24 +279,31 @@ def rasterize_colors(uv: np.ndarray, faces: np.ndarray, colors: np.ndarray, widt
         score = s.min(-1)
         near = score >= -reach
         if not near.any():
-            continue
+            return None
         t_idx, yy, xx = np.nonzero(near)
         w = s[near] / h[group[t_idx]]                                    # (N, 3)
         texel = (lo[group[t_idx], 1] + yy) * width + lo[group[t_idx], 0] + xx
         inside = score[near] >= 0
-        ring = ~inside & (state[texel] < 2)
-        # Extended linearly (what a bilinear lookup just inside the edge needs), unless
-        # that reaches far past a corner of a thin triangle: then the nearest point.
-        wr = w[ring]
-        far = wr.min(1) < -EXTEND
-        wr[far] = np.clip(wr[far], 0.0, None)
-        wr[far] /= wr[far].sum(1, keepdims=True)
-        w[ring] = wr
-        tri = f[group[t_idx]]
-        for sel, level in ((ring, 1), (inside, 2)):
-            t = texel[sel]
-            image[t] = np.einsum("nk,nkc->nc", w[sel], colors[tri[sel]])
-            state[t] = level
+        # Outside: extended linearly (what a bilinear lookup just inside the edge needs),
+        # unless that reaches far past a corner of a thin triangle: then the nearest point.
+        far = ~inside & (w.min(1) < -EXTEND)
+        wf = np.clip(w[far], 0.0, None)
+        w[far] = wf / wf.sum(1, keepdims=True)
+        value = np.einsum("nk,nkc->nc", w, colors[f[group[t_idx]]]).astype(np.float32)
+        return texel, inside, value
+
+    # The groups are computed on threads (numpy's loops release the GIL) and written in
+    # their order, so the image is the same for any thread count: a texel inside
+    # triangles takes the last one's blend, one only near triangles the last of those.
+    with ThreadPoolExecutor(max(1, min(4, os.cpu_count() or 1))) as pool:
+        for got in pool.map(hits, groups):
+            if got is None:
+                continue
+            texel, inside, value = got
+            ring = ~inside & (state[texel] < 2)
+            for sel, level in ((ring, 1), (inside, 2)):
+                image[texel[sel]] = value[sel]
+                state[texel[sel]] = level
     mask = (state > 0).reshape(height, width)
     return image.reshape(height, width, -1), mask
 
@@ -391,16 +403,19 @@ def _barycentric(q, a, b, c):
     return bary / np.maximum(bary.sum(1, keepdims=True), 1e-12)
 
 
-def transfer_colors(points: np.ndarray, normals: np.ndarray, source: SkinnedMesh, chunk: int = 16384):
+def transfer_colors(points: np.ndarray, normals: np.ndarray, source: SkinnedMesh, chunk: int = 16384,
+                    threads: int | None = None):
     """Linear-light RGBA (N, 4) of the ``source`` surface at the points (N, 3) of another
     surface close to it (a simplified copy), with that surface's unit normals (N, 3):
     each point takes the colour of the closest point on the source's triangles that face
     the same way (normals less than 90 degrees apart; any triangle where none does),
     among the :data:`TRANSFER_CANDIDATES` with the nearest centroids, blended from their
     corners' colours. The triangles facing the other way are the far side of something
-    thin or a surface the simplification brought near (an arm against the flank)."""
-    from scipy.spatial import cKDTree
+    thin or a surface the simplification brought near (an arm against the flank).
 
+    Chunks of ``chunk`` points run on ``threads`` threads (default: the CPU count, at
+    most 4; the KD-tree queries and numpy's loops release the GIL): 2.1 s instead of
+    3.9 s for 1.2M texels on 2 cores, the same result."""
     from .simplify import closest_on_triangles
 
     v = source.vertices.astype(np.float64)
@@ -411,7 +426,8 @@ def transfer_colors(points: np.ndarray, normals: np.ndarray, source: SkinnedMesh
     k = min(TRANSFER_CANDIDATES, len(f))
     tree = cKDTree(v[f].mean(axis=1))
     out = np.empty((len(points), 4))
-    for s in range(0, len(points), chunk):
+
+    def one(s: int) -> None:
         p = np.asarray(points[s:s + chunk], np.float64)
         _, idx = tree.query(p, k=k)
         idx = idx.reshape(len(p), k)
@@ -425,6 +441,10 @@ def transfer_colors(points: np.ndarray, normals: np.ndarray, source: SkinnedMesh
         face = idx[r, best]
         bary = _barycentric(q[r, best], *(v[f[face, c]] for c in range(3)))
         out[s:s + chunk] = np.einsum("nk,nkc->nc", bary, rgba[f[face]])
+
+    workers = threads if threads is not None else min(4, os.cpu_count() or 1)
+    with ThreadPoolExecutor(max(1, int(workers))) as pool:
+        list(pool.map(one, range(0, len(points), chunk)))         # list(): raise a chunk's error
     return out
 
 
