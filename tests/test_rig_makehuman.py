@@ -9,6 +9,7 @@ import warnings
 import numpy as np
 import pytest
 import trimesh
+from rig_checks import flank_motion
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -451,3 +452,23 @@ def test_toes_at_the_ball_of_the_foot(mh_root, base_rig):
     for side, s in (("left", "l"), ("right", "r")):
         truth = np.mean([cubes[f"joint-{s}-toe-{t}-1"] for t in range(1, 6)], axis=0)
         assert np.linalg.norm(pos[f"{side}Toes"] - truth) <= MAX_BOUND, side
+
+
+def test_raising_the_arms_leaves_the_flank_as_makehumans_own_weights_do(mh_root, base_rig):
+    # MakeHuman's artist weights on the same mesh and skeleton are the reference. By the
+    # distance to the bones' axes alone (radius_share 0, Pinocchio's rule) the flank
+    # followed the arm: 0.75 cm mean, 3.35 cm p95, against MakeHuman's 0.30 / 1.42.
+    from dataclasses import replace
+
+    from avatars import Avatar
+    from capture.rigging.weights import top_influences
+
+    body, avatar, _ = base_rig
+    truth = mt.canonical_weights(root=mh_root)[body.source_index]
+    joints, weights = top_influences(truth)
+    own = Avatar(replace(avatar.mesh, joints=joints, weights=weights), avatar.skeleton)
+    ours, theirs = flank_motion(avatar), flank_motion(own)
+    assert len(ours) >= 100
+    assert ours.mean() <= 1.25 * theirs.mean(), (ours.mean(), theirs.mean())
+    assert np.percentile(ours, 95) <= 1.25 * np.percentile(theirs, 95), \
+        (np.percentile(ours, 95), np.percentile(theirs, 95))

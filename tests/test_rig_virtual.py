@@ -9,6 +9,7 @@ from functools import cache
 
 import numpy as np
 import pytest
+from rig_checks import flank_motion
 
 from avatars.measurements import area_and_volume
 from capture.rigging import RigError, RigSettings, WeightSettings, rig_mesh
@@ -224,3 +225,17 @@ def test_geodesic_weights_hold_the_volume(clips, shared_data, clip_name):
     r = _check_deformation(avatar, clip)
     assert r["volume_change"] < 0.10, f"geodesic {clip_name}: volume changed by {r['volume_change']:.1%}"
     assert r["grow"] < 0.25 * r["limb"]
+
+
+def test_arms_close_to_the_body_rise_without_the_flank(parametric_avatar):
+    # The capture pose holds the arms 25 degrees from the body, so the thin upper arm is
+    # nearer than the spine to much of the chest's side. Baseline in the same run: the
+    # nearest bone by the distance to its axis alone (Pinocchio's rule, radius_share 0)
+    # drags the flank 5.3 cm on average when the arms rise into the T-pose; measured to
+    # the limb's surface, 4.1 cm.
+    subject = parametric_human(HumanShape(), MeshingSettings(voxel=0.015))
+    axis_only, _ = rig_mesh(subject.vertices, subject.faces,
+                            settings=RigSettings(weights=WeightSettings(radius_share=0.0)))
+    ours, baseline = flank_motion(parametric_avatar), flank_motion(axis_only)
+    assert len(ours) >= 500
+    assert ours.mean() <= 0.85 * baseline.mean(), (ours.mean(), baseline.mean())

@@ -10,7 +10,8 @@ Bone heat (Baran & Popovic 2007). For each joint i solve
 matrix), ``M`` the lumped vertex areas (so the system is the area-weighted
 ``(-Delta + H) w = H p``), ``H = c / d^2`` with ``d`` the distance from the vertex to
 its nearest *visible* bone (the segment from the vertex to the bone stays inside the
-voxel volume) and ``p_i`` marking the vertices whose nearest visible bone is ``i``.
+voxel volume; "nearest" measured to the limb's surface, ``WeightSettings.radius_share``)
+and ``p_i`` marking the vertices whose nearest visible bone is ``i``.
 One sparse factorisation, one back-substitution per joint (all joints at once as a
 matrix right-hand side). The factorisation's fill-in grows faster than the vertex
 count (Pinocchio spends 95 of its 106 s there at 334K vertices), so above
@@ -74,6 +75,17 @@ class WeightSettings:
         height (beyond it a bone's weight is negligible next to a nearer bone's).
     min_weight: influences below this share of a vertex's total are dropped before
         renormalising (the 4 largest are kept in any case).
+    radius_share: bone heat's nearest bone (the ``p_i`` and ``H`` of each vertex) is the
+        one with the least distance less this share of the body's radius at the bone's
+        closest point (the volume's distance field): with 1, the distance to the limb's
+        surface rather than to its axis. By the axis alone (0, Pinocchio's rule) the
+        thin upper arm beside a broad torso is nearer than the spine for the chest's
+        sides and front below the armpit, so they follow the arm: re-posed into the VRM
+        T-pose, MakeHuman's flank 8-25 cm below the shoulder moved 0.75 cm mean / 3.4 cm
+        p95, against 0.30 / 1.42 with MakeHuman's own weights; with 1: 0.24 / 1.12, and
+        on the parametric human, arms 25 degrees from the body, 5.3 -> 4.1 cm mean.
+        MakeHuman's influence sets match as well (precision / recall 0.93 / 0.94 either
+        way); 2 takes the torso too far into the limbs (pooled precision 0.79).
     """
 
     method: str = "heat"
@@ -83,6 +95,7 @@ class WeightSettings:
     beyond_nearest: bool = True
     geodesic_limit: float = 0.3
     min_weight: float = 0.01
+    radius_share: float = 1.0
 
     def __post_init__(self):
         if self.method not in ("heat", "geodesic"):
@@ -209,12 +222,17 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray):
 
 
 def _visible_nearest(points: np.ndarray, grid: VoxelGrid, bones: Bones, candidates: int = 4,
-                     samples: int = 10):
+                     samples: int = 10, radius_share: float = 0.0):
     """Per point: index of the nearest joint whose closest segment point is visible
-    through the volume (else the nearest joint, flagged), and its distance."""
+    through the volume (else the nearest joint, flagged), and its distance. "Nearest"
+    ranks by the distance less ``radius_share`` times the body's radius at the bone's
+    closest point (the volume's distance field there)."""
     dist, close = joint_distances(points, bones)
     k = min(candidates, bones.joint_count)
-    order = np.argsort(dist, axis=1)[:, :k]                       # (N, k)
+    rank = dist
+    if radius_share:
+        rank = dist - radius_share * grid.distance[tuple(np.moveaxis(grid.index_of(close), -1, 0))]
+    order = np.argsort(rank, axis=1)[:, :k]                       # (N, k)
     d_k = np.take_along_axis(dist, order, 1)
     c_k = np.take_along_axis(close, order[..., None], 1)          # (N, k, 3)
     # A slightly grown volume: a surface vertex may sit in a voxel the carving missed.
@@ -260,8 +278,8 @@ def _cluster_mesh(vertices: np.ndarray, faces: np.ndarray, target: int):
     return cv, cf[np.sort(first)], cluster
 
 
-def _heat_solve(vertices, faces, grid, bones, c):
-    j, d, any_vis, _ = _visible_nearest(vertices, grid, bones)
+def _heat_solve(vertices, faces, grid, bones, c, radius_share=0.0):
+    j, d, any_vis, _ = _visible_nearest(vertices, grid, bones, radius_share=radius_share)
     n = len(vertices)
     K, M = cotangent_laplacian(vertices, faces)
     Hd = c / np.maximum(d, 1e-3 * grid.size) ** 2
@@ -283,9 +301,9 @@ def bone_heat(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid, bones: B
     v = np.asarray(vertices, np.float64)
     f = np.asarray(faces, np.int64)
     if len(v) <= settings.max_solve_vertices:
-        return _heat_solve(v, f, grid, bones, settings.heat_c)
+        return _heat_solve(v, f, grid, bones, settings.heat_c, settings.radius_share)
     cv, cf, cluster = _cluster_mesh(v, f, settings.max_solve_vertices)
-    Wc = _heat_solve(cv, cf, grid, bones, settings.heat_c)
+    Wc = _heat_solve(cv, cf, grid, bones, settings.heat_c, settings.radius_share)
     # Carry back: inverse-distance weights over the nearest coarse vertices, trusting
     # only those about as near as the nearest (no bleeding across a gap to the next
     # finger).
