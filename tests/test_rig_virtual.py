@@ -232,7 +232,7 @@ def test_arms_close_to_the_body_rise_without_the_flank(parametric_avatar):
     # nearer than the spine to much of the chest's side. Baseline in the same run: the
     # nearest bone by the distance to its axis alone (Pinocchio's rule, radius_share 0)
     # drags the flank 5.3 cm on average when the arms rise into the T-pose; measured to
-    # the limb's surface, 4.1 cm.
+    # the limb's surface, 4.0 cm.
     subject = parametric_human(HumanShape(), MeshingSettings(voxel=0.015))
     axis_only, _ = rig_mesh(subject.vertices, subject.faces,
                             settings=RigSettings(weights=WeightSettings(radius_share=0.0)))

@@ -77,15 +77,15 @@ class WeightSettings:
         renormalising (the 4 largest are kept in any case).
     radius_share: bone heat's nearest bone (the ``p_i`` and ``H`` of each vertex) is the
         one with the least distance less this share of the body's radius at the bone's
-        closest point (the volume's distance field): with 1, the distance to the limb's
-        surface rather than to its axis. By the axis alone (0, Pinocchio's rule) the
-        thin upper arm beside a broad torso is nearer than the spine for the chest's
-        sides and front below the armpit, so they follow the arm: re-posed into the VRM
-        T-pose, MakeHuman's flank 8-25 cm below the shoulder moved 0.75 cm mean / 3.4 cm
-        p95, against 0.30 / 1.42 with MakeHuman's own weights; with 1: 0.24 / 1.12, and
-        on the parametric human, arms 25 degrees from the body, 5.3 -> 4.1 cm mean.
-        MakeHuman's influence sets match as well (precision / recall 0.93 / 0.94 either
-        way); 2 takes the torso too far into the limbs (pooled precision 0.79).
+        closest point: with 1, the distance to the limb's surface rather than to its
+        axis. By the axis alone (0, Pinocchio's rule) the thin upper arm beside a broad
+        torso is nearer than the spine for the chest's sides and front below the
+        armpit, so they follow the arm. Re-posed into the VRM T-pose, MakeHuman's flank
+        8-25 cm below the shoulder moved 0.75 cm mean / 3.35 cm p95 with 0, 0.30 / 1.42
+        with MakeHuman's own weights, 0.21 / 1.06 with 1; on the parametric human (arms
+        25 degrees from the body) 5.3 -> 4.0 cm mean, on the scanned ada 5.6 -> 3.5 cm.
+        MakeHuman's influence sets match as well (precision / recall 0.93 / 0.95 with 0
+        and with 1); 2 takes the torso too far into the limbs (pooled precision 0.79).
     """
 
     method: str = "heat"
@@ -226,12 +226,18 @@ def _visible_nearest(points: np.ndarray, grid: VoxelGrid, bones: Bones, candidat
     """Per point: index of the nearest joint whose closest segment point is visible
     through the volume (else the nearest joint, flagged), and its distance. "Nearest"
     ranks by the distance less ``radius_share`` times the body's radius at the bone's
-    closest point (the volume's distance field there)."""
+    closest point (the volume's city-block distance field there)."""
     dist, close = joint_distances(points, bones)
     k = min(candidates, bones.joint_count)
     rank = dist
     if radius_share:
-        rank = dist - radius_share * grid.distance[tuple(np.moveaxis(grid.index_of(close), -1, 0))]
+        # The radius from the city-block distance transform: 12 ms instead of the exact
+        # transform's 130-300 ms, and exact for a limb whose axis lies in a coordinate
+        # plane (the way out along the third axis is perpendicular to it; at most 22 %
+        # long for a diagonal axis). On MakeHuman it matched the weights as well.
+        radius = ndimage.distance_transform_cdt(grid.solid, metric="taxicab") * grid.size
+        r = radius[tuple(np.moveaxis(grid.index_of(close), -1, 0))]
+        rank = dist - radius_share * r
     order = np.argsort(rank, axis=1)[:, :k]                       # (N, k)
     d_k = np.take_along_axis(dist, order, 1)
     c_k = np.take_along_axis(close, order[..., None], 1)          # (N, k, 3)
