@@ -20,12 +20,13 @@ turned out a little), so :func:`vrm_tpose` re-poses it first:
 
 Linear blending is what DCC tools' "apply pose as rest pose" does, and it shows where
 arms hung close to the body: raised from 50 degrees below horizontal (MakeHuman's
-A-pose) the mesh's volume grows 1.3 %; from the 62-64 degrees of the project's
-scanned and parametric people, 6.7-8.2 % (10.8 % for the demo's reduced captures):
-the flank just under each armpit is mostly the upper arm's in the rig's weights, and
-rises with it. Weights that part flank from arm there, or a re-posing that keeps
-surfaces rigid (as-rigid-as-possible), would do better. The re-posing report gives
-the figure for every file.
+A-pose) the mesh's volume grows 0.5 %; from the 62-65 degrees of the project's
+scanned and parametric people, 5.8-6.7 %: the armpit's skin is shared by arm and
+torso in the rig's weights and stretches with the arm. (Bone heat by the distance to
+the bones' axes gave 1.3 % and 6.9-8.5 %, the chest's sides following the arm; see
+``capture.rigging.weights.WeightSettings.radius_share``.) A re-posing that keeps
+surfaces rigid (as-rigid-as-possible) would do better still. The re-posing report
+gives the figure for every file.
 
 Vertex colours (a capture's) are baked into a base-colour texture
 (:mod:`avatars.texture`): the MToon and Standard shaders of Unity-based VRM
