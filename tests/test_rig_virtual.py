@@ -239,3 +239,8 @@ def test_arms_close_to_the_body_rise_without_the_flank(parametric_avatar):
     ours, baseline = flank_motion(parametric_avatar), flank_motion(axis_only)
     assert len(ours) >= 500
     assert ours.mean() <= 0.85 * baseline.mean(), (ours.mean(), baseline.mean())
+    # Geodesic binding, likewise: 11.3 cm from the bones' voxels alone, 6.0 cm less half
+    # the limb's radius.
+    geo = {share: flank_motion(rig_mesh(subject.vertices, subject.faces, settings=RigSettings(
+        weights=WeightSettings(method="geodesic", geodesic_radius_share=share)))[0]) for share in (0.0, 0.5)}
+    assert geo[0.5].mean() <= 0.7 * geo[0.0].mean(), (geo[0.5].mean(), geo[0.0].mean())

@@ -86,6 +86,13 @@ class WeightSettings:
         25 degrees from the body) 5.3 -> 4.0 cm mean, on the scanned ada 5.6 -> 3.5 cm.
         MakeHuman's influence sets match as well (precision / recall 0.93 / 0.95 with 0
         and with 1); 2 takes the torso too far into the limbs (pooled precision 0.79).
+    geodesic_radius_share: the same for geodesic binding: each bone's geodesic distance
+        less this share of the body's radius at the bone's closest point. The torso's
+        bones then reach their own flank before a close arm does: the flank above moved
+        1.34 cm mean / 7.1 cm p95 on MakeHuman with 0, 0.54 / 3.5 with 0.5, and on the
+        parametric human 11.3 -> 6.0 cm mean (the T-pose's volume +11.7 -> +7.0 %). More
+        spreads the broad bones' influence everywhere: MakeHuman's pooled precision
+        0.89 with 0, 0.87 with 0.5, 0.85 with 0.7, 0.82 with 1.
     """
 
     method: str = "heat"
@@ -96,6 +103,7 @@ class WeightSettings:
     geodesic_limit: float = 0.3
     min_weight: float = 0.01
     radius_share: float = 1.0
+    geodesic_radius_share: float = 0.5
 
     def __post_init__(self):
         if self.method not in ("heat", "geodesic"):
@@ -221,6 +229,16 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray):
 # --------------------------------------------------------------------------- bone heat
 
 
+def _limb_radius(grid: VoxelGrid, points: np.ndarray) -> np.ndarray:
+    """(...) metres from each point (..., 3) inside the volume to its outside (0 outside):
+    the body's radius at a bone's point. From the city-block distance transform: 12 ms
+    instead of the exact transform's 130-300 ms, and exact for a limb whose axis lies in
+    a coordinate plane (the way out along the third axis is perpendicular to it; at
+    most 22 % long for a diagonal axis); on MakeHuman it matched the weights as well."""
+    radius = ndimage.distance_transform_cdt(grid.solid, metric="taxicab")
+    return radius[tuple(np.moveaxis(grid.index_of(points), -1, 0))] * grid.size
+
+
 def _visible_nearest(points: np.ndarray, grid: VoxelGrid, bones: Bones, candidates: int = 4,
                      samples: int = 10, radius_share: float = 0.0):
     """Per point: index of the nearest joint whose closest segment point is visible
@@ -231,13 +249,7 @@ def _visible_nearest(points: np.ndarray, grid: VoxelGrid, bones: Bones, candidat
     k = min(candidates, bones.joint_count)
     rank = dist
     if radius_share:
-        # The radius from the city-block distance transform: 12 ms instead of the exact
-        # transform's 130-300 ms, and exact for a limb whose axis lies in a coordinate
-        # plane (the way out along the third axis is perpendicular to it; at most 22 %
-        # long for a diagonal axis). On MakeHuman it matched the weights as well.
-        radius = ndimage.distance_transform_cdt(grid.solid, metric="taxicab") * grid.size
-        r = radius[tuple(np.moveaxis(grid.index_of(close), -1, 0))]
-        rank = dist - radius_share * r
+        rank = dist - radius_share * _limb_radius(grid, close)
     order = np.argsort(rank, axis=1)[:, :k]                       # (N, k)
     d_k = np.take_along_axis(dist, order, 1)
     c_k = np.take_along_axis(close, order[..., None], 1)          # (N, k, 3)
@@ -387,6 +399,9 @@ def geodesic_binding(vertices: np.ndarray, grid: VoxelGrid, bones: Bones,
     D = np.empty((len(vertices), bones.joint_count))
     for j in range(bones.joint_count):                     # one Dijkstra per joint
         D[:, j] = g.geodesic(_bone_voxels(g, grid, bones, j), limit=limit)[node] / grid.size
+    if settings.geodesic_radius_share:
+        _, close = joint_distances(np.asarray(vertices, np.float64), bones)
+        D = np.maximum(D - settings.geodesic_radius_share * _limb_radius(grid, close) / grid.size, 0.0)
     W = geodesic_falloff(D, settings.falloff, settings.beyond_nearest)
     # A vertex farther than the limit from every bone (a distant prop) takes its
     # nearest joint.
