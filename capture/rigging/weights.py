@@ -92,7 +92,7 @@ class WeightSettings:
         1.34 cm mean / 7.1 cm p95 on MakeHuman with 0, 0.54 / 3.5 with 0.5, and on the
         parametric human 11.3 -> 6.0 cm mean (the T-pose's volume +11.7 -> +7.0 %). More
         spreads the broad bones' influence everywhere: MakeHuman's pooled precision
-        0.89 with 0, 0.87 with 0.5, 0.85 with 0.7, 0.82 with 1.
+        0.89 with 0, 0.88 with 0.5, 0.85 with 0.7, 0.82 with 1.
     """
 
     method: str = "heat"
@@ -235,8 +235,13 @@ def _limb_radius(grid: VoxelGrid, points: np.ndarray) -> np.ndarray:
     instead of the exact transform's 130-300 ms, and exact for a limb whose axis lies in
     a coordinate plane (the way out along the third axis is perpendicular to it; at
     most 22 % long for a diagonal axis); on MakeHuman it matched the weights as well."""
-    radius = ndimage.distance_transform_cdt(grid.solid, metric="taxicab")
+    radius = _city_block_radius(grid)
     return radius[tuple(np.moveaxis(grid.index_of(points), -1, 0))] * grid.size
+
+
+def _city_block_radius(grid: VoxelGrid) -> np.ndarray:
+    """(nx, ny, nz) float32 voxels from each inside voxel to the outside, city-block."""
+    return ndimage.distance_transform_cdt(grid.solid, metric="taxicab").astype(np.float32)
 
 
 def _visible_nearest(points: np.ndarray, grid: VoxelGrid, bones: Bones, candidates: int = 4,
@@ -400,8 +405,14 @@ def geodesic_binding(vertices: np.ndarray, grid: VoxelGrid, bones: Bones,
     for j in range(bones.joint_count):                     # one Dijkstra per joint
         D[:, j] = g.geodesic(_bone_voxels(g, grid, bones, j), limit=limit)[node] / grid.size
     if settings.geodesic_radius_share:
-        _, close = joint_distances(np.asarray(vertices, np.float64), bones)
-        D = np.maximum(D - settings.geodesic_radius_share * _limb_radius(grid, close) / grid.size, 0.0)
+        # Per voxel the vertices read (as their distances are), at the voxel's centre.
+        radius = _city_block_radius(grid)
+        used, back = np.unique(node, return_inverse=True)
+        less = np.empty((len(used), bones.joint_count), np.float32)
+        for s in range(0, len(used), 32768):                # bounded (n, J, 3) temporaries
+            _, close = joint_distances(g.points[used[s:s + 32768]], bones)
+            less[s:s + 32768] = radius[tuple(np.moveaxis(grid.index_of(close), -1, 0))]
+        D = np.maximum(D - settings.geodesic_radius_share * less[back.ravel()], 0.0)
     W = geodesic_falloff(D, settings.falloff, settings.beyond_nearest)
     # A vertex farther than the limit from every bone (a distant prop) takes its
     # nearest joint.
