@@ -29,6 +29,8 @@ from avatars import SkinnedMesh, simplify
 from avatars.simplify import geometric_error, limit_influences
 from motions.atomic import atomic_file
 
+from .cache import cache_folder as _cache_folder
+
 #: Bump when the decimation or the file layout changes (invalidates caches).
 LOD_FORMAT = 4
 
@@ -180,9 +182,7 @@ def mesh_hash(mesh: SkinnedMesh) -> str:
 def cache_folder(near) -> Path:
     """The ``lod/`` cache folder for a file or a folder (:func:`runtime.cache.cache_folder`:
     inside a library capture next to its avatar.glb, otherwise the user's cache)."""
-    from .cache import cache_folder as folder_for
-
-    return folder_for(near, "lod")
+    return _cache_folder(near, "lod")
 
 
 def _level_path(folder: Path, digest: str, ratio: float, agg: float) -> Path:

@@ -38,6 +38,7 @@ from motions.atomic import atomic_file
 from motions.defaults import default_clips
 
 from .animation import AnimationSettings, LocomotionClips
+from .cache import cache_folder
 
 #: Bump when the cached retarget files change meaning.
 RETARGET_FORMAT = 1
@@ -175,8 +176,6 @@ class RetargetCache:
             return hit
         path = None
         if self.disk and near is not None:
-            from .cache import cache_folder
-
             path = cache_folder(near, "retarget") / f"{key}.npz"
             out = self._load(path, avatar, clips)
             if out is not None:

@@ -229,19 +229,20 @@ def cotangent_laplacian(vertices: np.ndarray, faces: np.ndarray):
 # --------------------------------------------------------------------------- bone heat
 
 
-def _limb_radius(grid: VoxelGrid, points: np.ndarray) -> np.ndarray:
-    """(...) metres from each point (..., 3) inside the volume to its outside (0 outside):
-    the body's radius at a bone's point. From the city-block distance transform: 12 ms
-    instead of the exact transform's 130-300 ms, and exact for a limb whose axis lies in
-    a coordinate plane (the way out along the third axis is perpendicular to it; at
-    most 22 % long for a diagonal axis); on MakeHuman it matched the weights as well."""
-    radius = _city_block_radius(grid)
-    return radius[tuple(np.moveaxis(grid.index_of(points), -1, 0))] * grid.size
-
-
 def _city_block_radius(grid: VoxelGrid) -> np.ndarray:
     """(nx, ny, nz) float32 voxels from each inside voxel to the outside, city-block."""
     return ndimage.distance_transform_cdt(grid.solid, metric="taxicab").astype(np.float32)
+
+
+def _limb_radius(grid: VoxelGrid, points: np.ndarray, radius: np.ndarray | None = None) -> np.ndarray:
+    """(...) metres from each point (..., 3) inside the volume to its outside (0 outside):
+    the body's radius at a bone's point. From the city-block distance transform
+    (``radius``, :func:`_city_block_radius`, computed when not given): 12 ms instead of
+    the exact transform's 130-300 ms, and exact for a limb whose axis lies in a
+    coordinate plane (the way out along the third axis is perpendicular to it; at most
+    22 % long for a diagonal axis); on MakeHuman it matched the weights as well."""
+    radius = _city_block_radius(grid) if radius is None else radius
+    return radius[tuple(np.moveaxis(grid.index_of(points), -1, 0))] * grid.size
 
 
 def _visible_nearest(points: np.ndarray, grid: VoxelGrid, bones: Bones, candidates: int = 4,
@@ -411,8 +412,8 @@ def geodesic_binding(vertices: np.ndarray, grid: VoxelGrid, bones: Bones,
         less = np.empty((len(used), bones.joint_count), np.float32)
         for s in range(0, len(used), 32768):                # bounded (n, J, 3) temporaries
             _, close = joint_distances(g.points[used[s:s + 32768]], bones)
-            less[s:s + 32768] = radius[tuple(np.moveaxis(grid.index_of(close), -1, 0))]
-        D = np.maximum(D - settings.geodesic_radius_share * less[back.ravel()], 0.0)
+            less[s:s + 32768] = _limb_radius(grid, close, radius)
+        D = np.maximum(D - settings.geodesic_radius_share * less[back.ravel()] / grid.size, 0.0)
     W = geodesic_falloff(D, settings.falloff, settings.beyond_nearest)
     # A vertex farther than the limit from every bone (a distant prop) takes its
     # nearest joint.
