@@ -173,8 +173,11 @@ def _draw(path, camera, query: dict, timeout: float) -> tuple[np.ndarray, dict |
              "eye": ",".join(map(str, camera.eye)), "target": ",".join(map(str, camera.target)), **query}
     url = f"http://127.0.0.1:{server.server_address[1]}/render.html?{urllib.parse.urlencode(query)}"
     with tempfile.TemporaryDirectory() as profile:
+        # Chromium keeps its singleton socket in a folder of its own under TMPDIR, which
+        # it cannot remove once killed: that folder goes inside the profile, removed here.
         proc = subprocess.Popen([chromium(), *FLAGS, f"--user-data-dir={profile}", url],
-                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+                                stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True,
+                                env={**os.environ, "TMPDIR": profile})
         try:
             came = result["event"].wait(timeout)
         finally:
