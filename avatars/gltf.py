@@ -11,8 +11,15 @@ otherwise. Avatar metadata and clip settings go into ``extras``.
 joints get stable names from their node index, transforms of the nodes above the
 skeleton are applied, node scales are baked into the rest pose, and the mesh is
 re-bound so that its stored vertices are what the rest pose shows (the skinned
-result is unchanged). Weights that do not sum to 1 are renormalised, as Blender does.
-What was changed on import is recorded in ``avatar.meta["import"]``.
+result is unchanged wherever a vertex's bones keep their bind-pose arrangement in the
+rest pose, as in the Khronos samples; linear blending cannot carry a bind pose that
+differs joint by joint exactly into another pose). Weights that do not sum to 1 are renormalised, as Blender does.
+A character made of several skinned meshes (body, clothes, hair, eyes) is read as one:
+every skinned mesh node whose skin's joints hang from the same top node as the first
+one's, on the union of their joints, each mesh re-bound by its own skin (others, a
+second character, are left out with a warning). Primitives with different materials
+get one texture (:mod:`avatars.materials`). What was changed on import is recorded in
+``avatar.meta["import"]``.
 
 Colour convention: ``SkinnedMesh.colors`` are sRGB bytes (what a camera records);
 glTF's ``COLOR_0`` is linear, so it is written as float linear RGBA and converted back.
@@ -36,6 +43,7 @@ from motions.atomic import write_bytes
 from motions.skeleton import sanitize_name
 
 from .avatar import Avatar
+from .materials import Look, combine_looks
 from .mesh import INFLUENCES, WEIGHT_SUM_TOLERANCE, SkinnedMesh, normalize_weights, vertex_normals
 from .srgb import linear_to_srgb, srgb_to_linear
 
@@ -512,33 +520,52 @@ def read_bytes(data: bytes, name: str = "<bytes>", *, rebind: bool = True):
     return _read_doc(_parse(data, name, None), rebind)
 
 
+def _skin_joint_list(d: _Doc, node_index: int) -> list[int]:
+    node = d.doc.nodes[node_index]
+    try:
+        skin = d.doc.skins[node.skin]
+        d.doc.meshes[node.mesh]
+    except (IndexError, TypeError):
+        raise d.fail(f"node {node_index} refers to a missing mesh or skin") from None
+    joints = list(skin.joints or [])
+    if not joints or len(set(joints)) != len(joints) or min(joints) < 0 or max(joints) >= len(d.doc.nodes):
+        raise d.fail(f"skin {node.skin} has an invalid joint list {joints[:8]}...")
+    return joints
+
+
+def _top(node_parent: np.ndarray, n: int) -> int:
+    while node_parent[n] >= 0:
+        n = int(node_parent[n])
+    return n
+
+
 def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
     doc = d.doc
     skinned = [i for i, n in enumerate(doc.nodes) if n.mesh is not None and n.skin is not None]
     if not skinned:
         raise d.fail("no skinned mesh (a node with both 'mesh' and 'skin')")
-    mesh_node = doc.nodes[skinned[0]]
-    if len(skinned) > 1:
-        warnings.warn(f"{d.name}: {len(skinned)} skinned mesh nodes; reading only node "
-                      f"{skinned[0]}", GltfWarning, stacklevel=3)
-    try:
-        skin = doc.skins[mesh_node.skin]
-        gmesh = doc.meshes[mesh_node.mesh]
-    except (IndexError, TypeError):
-        raise d.fail(f"node {skinned[0]} refers to a missing mesh or skin") from None
     ours = isinstance(doc.extras, dict) and EXTRAS_KEY in doc.extras
     note: dict = {}
-
-    # -- skeleton: skin joints in topological order -----------------------------
     node_parent = _node_parents(d)
-    skin_joints = list(skin.joints or [])
-    if not skin_joints or len(set(skin_joints)) != len(skin_joints) or \
-            min(skin_joints) < 0 or max(skin_joints) >= len(doc.nodes):
-        raise d.fail(f"skin {mesh_node.skin} has an invalid joint list {skin_joints[:8]}...")
+
+    # -- which meshes: every skinned mesh node whose skin is a part of the first one's
+    #    skeleton (the same top node: a character's body, hair, clothes, eyes) -----
+    skin_lists = {n: _skin_joint_list(d, n) for n in skinned}
+    top = _top(node_parent, skin_lists[skinned[0]][0])
+    merged = [n for n in skinned if all(_top(node_parent, j) == top for j in skin_lists[n])]
+    if len(merged) < len(skinned):
+        warnings.warn(f"{d.name}: {len(skinned) - len(merged)} of {len(skinned)} skinned mesh nodes "
+                      f"belong to another skeleton than node {skinned[0]}'s and are left out",
+                      GltfWarning, stacklevel=3)
+    if len(merged) > 1:
+        note["meshes_merged"] = len(merged)
+
+    # -- skeleton: the joints of those skins in topological order ---------------
+    skin_joints: list[int] = []
+    for n in merged:
+        skin_joints += [j for j in skin_lists[n] if j not in skin_joints]
     order = _topological_order(skin_joints, node_parent)
     joint_nodes = [skin_joints[k] for k in order]
-    remap = np.empty(len(skin_joints), np.int64)
-    remap[order] = np.arange(len(order))
     pos_of_node = {n: i for i, n in enumerate(joint_nodes)}
 
     parents, direct = [], True
@@ -566,42 +593,84 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
         skeleton = _skeleton_from_world(d, names, parents, joint_world)
         note["node_transforms_baked"] = True
 
-    # -- mesh -------------------------------------------------------------------
-    mesh_parts = _read_primitives(d, gmesh)
-    verts, normals, faces, colors, uv, jts, wts = mesh_parts
-    jts = remap[jts]
-    ibm_raw = (d.accessor(skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1)
-               if skin.inverseBindMatrices is not None
-               else np.tile(np.eye(4), (len(skin_joints), 1, 1)))
-    if len(ibm_raw) < len(skin_joints):
-        raise d.fail(f"skin has {len(skin_joints)} joints but {len(ibm_raw)} inverse bind matrices")
-    ibm = ibm_raw[: len(skin_joints)][order]
+    # -- meshes: each bound by its own skin -------------------------------------
+    n_j = len(joint_nodes)
+    ibm = np.full((n_j, 4, 4), np.nan)
+    prims, binds = [], []
+    for node_index in merged:
+        node = doc.nodes[node_index]
+        skin = doc.skins[node.skin]
+        to_skeleton = np.array([pos_of_node[j] for j in skin_lists[node_index]], np.int64)
+        k = len(to_skeleton)
+        ibm_raw = (d.accessor(skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1)
+                   if skin.inverseBindMatrices is not None else np.tile(np.eye(4), (k, 1, 1)))
+        if len(ibm_raw) < k:
+            raise d.fail(f"skin {node.skin} has {k} joints but {len(ibm_raw)} inverse bind matrices")
+        own = np.tile(np.eye(4), (n_j, 1, 1))
+        own[to_skeleton] = ibm_raw[:k]
+        fresh = np.isnan(ibm[to_skeleton, 0, 0])
+        ibm[to_skeleton[fresh]] = ibm_raw[:k][fresh]
+        for prim in _read_primitives(d, doc.meshes[node.mesh]):
+            if prim["joints"].size and (prim["joints"].min() < 0 or prim["joints"].max() >= k):
+                raise d.fail(f"mesh {node.mesh}: a vertex names joint {int(prim['joints'].max())} of a "
+                             f"skin with {k} joints")
+            prim["joints"] = to_skeleton[prim["joints"]]
+            prims.append(prim)
+            binds.append(own)
+    ibm[np.isnan(ibm[:, 0, 0])] = np.eye(4)
 
-    sums = wts.sum(axis=1)
-    off = np.abs(sums - 1.0) > WEIGHT_SUM_TOLERANCE
-    if np.any(off) or wts.shape[1] != INFLUENCES:
-        jts, wts = _top_influences(jts, wts)
-        if np.any(off):
-            note["renormalized_weights"] = int(off.sum())
-            warnings.warn(f"{d.name}: renormalised the weights of {int(off.sum())} vertices "
-                          f"that did not sum to 1", GltfWarning, stacklevel=3)
-    else:
-        jts, wts = jts.astype(np.uint16), wts.astype(np.float32)
+    renormalized = 0
+    for prim in prims:
+        jts, wts = prim["joints"], prim["weights"]
+        off = np.abs(wts.sum(axis=1) - 1.0) > WEIGHT_SUM_TOLERANCE
+        if np.any(off) or wts.shape[1] != INFLUENCES:
+            jts, wts = _top_influences(jts, wts)
+            renormalized += int(off.sum())
+        jts = np.where(wts > 0, jts, 0)   # unused slots name joint 0 (the validator warns otherwise)
+        prim["joints"], prim["weights"] = jts.astype(np.uint16), wts.astype(np.float32)
+    if renormalized:
+        note["renormalized_weights"] = renormalized
+        warnings.warn(f"{d.name}: renormalised the weights of {renormalized} vertices "
+                      f"that did not sum to 1", GltfWarning, stacklevel=3)
 
-    skin_world = joint_world @ ibm
-    bind_error = float(np.abs(skeleton.rest_global @ ibm - skin_world).max()) if not plain else 0.0
-    rest_ok = float(np.abs(skeleton.rest_global @ ibm - np.eye(4)).max()) < 1e-5
+    rest_global = skeleton.rest_global
+    skin_worlds = [joint_world @ own for own in binds]
+    bind_error = max((float(np.abs(rest_global @ own - sw).max()) for own, sw in zip(binds, skin_worlds)),
+                     default=0.0) if not plain else 0.0
+    rest_ok = all(float(np.abs(rest_global @ own - np.eye(4)).max()) < 1e-5 for own in binds)
     if rebind and (not plain or not rest_ok):
-        verts, normals = _skin_rest(verts, normals, jts, wts, skin_world)
-        ibm = np.linalg.inv(skeleton.rest_global)
+        for prim, sw in zip(prims, skin_worlds):
+            prim["vertices"], prim["normals"] = _skin_rest(prim["vertices"], prim["normals"],
+                                                           prim["joints"], prim["weights"], sw)
+        ibm = np.linalg.inv(rest_global)
         note["rebound"] = True
     elif not plain and bind_error > 1e-4:
         raise d.fail("node transforms must be baked to represent this skeleton; "
                      "read it with rebind=True")
+    elif len(merged) > 1 and not rest_ok:
+        raise d.fail("the skinned meshes are bound in different poses; read them with rebind=True")
 
-    texture, base_color = _read_material(d, gmesh)
-    if texture is not None and uv is None:
-        texture = None
+    verts, normals, faces, colors, uv, jts, wts, part = _concatenate(prims)
+    looks, keys = [], {}
+    for prim in prims:
+        key = prim["material"]
+        if key not in keys:
+            keys[key] = len(looks)
+            looks.append(_read_material(d, key))
+    vertex_look = np.array([keys[prim["material"]] for prim in prims])[part]
+    if len(looks) == 1:
+        texture, base_color = looks[0].texture, looks[0].factor
+        if uv is None:
+            texture = None
+    else:
+        look = combine_looks(looks, vertex_look, uv, colors)
+        uv, colors, texture, base_color = look.uv, look.colors, look.texture, look.base_color
+        note["materials_combined"] = len(looks)
+        if look.wrapped:
+            note["texture_coordinates_wrapped"] = look.wrapped
+            warnings.warn(f"{d.name}: {look.wrapped} texture coordinates outside [0, 1] (a tiling "
+                          f"texture) were wrapped into one atlas tile; triangles across a tile's "
+                          f"border show the wrong texels", GltfWarning, stacklevel=3)
     mesh = SkinnedMesh(verts.astype(np.float32), faces, jts, wts, ibm, normals=normals,
                        colors=colors, uv=uv, texture=texture, base_color=base_color)
     if ours:
@@ -662,7 +731,10 @@ def _top_influences(jts: np.ndarray, wts: np.ndarray):
     return normalize_weights(jts, wts)
 
 
-def _read_primitives(d: _Doc, gmesh: gl.Mesh):
+def _read_primitives(d: _Doc, gmesh: gl.Mesh) -> list[dict]:
+    """The triangle primitives of a mesh, each a dict of its arrays (``vertices``,
+    ``normals``, ``faces``, ``colors``, ``uv``, ``joints``, ``weights``: None where the
+    primitive has none) and its ``material`` index."""
     parts = []
     for p_i, prim in enumerate(gmesh.primitives):
         mode = 4 if prim.mode is None else prim.mode
@@ -696,43 +768,49 @@ def _read_primitives(d: _Doc, gmesh: gl.Mesh):
             c[:, :3] = linear_to_srgb(c[:, :3])
             c = np.round(np.clip(c, 0, 1) * 255).astype(np.uint8)
         uv = d.accessor(a.TEXCOORD_0).astype(np.float32) if a.TEXCOORD_0 is not None else None
-        parts.append((v, n, f.reshape(-1, 3), c, uv, jt, wt))
+        parts.append({"vertices": v, "normals": n, "faces": f.reshape(-1, 3), "colors": c, "uv": uv,
+                      "joints": jt, "weights": wt, "material": prim.material})
     if not parts:
         raise d.fail("the skinned mesh has no primitives")
-    offsets = np.cumsum([0] + [len(p[0]) for p in parts])[:-1]
+    return parts
 
-    def cat(k, fill):
-        items = [p[k] for p in parts]
+
+def _concatenate(parts: list[dict]):
+    """One mesh's arrays from primitives' (:func:`_read_primitives`), and (V,) the
+    primitive each vertex came from."""
+    offsets = np.cumsum([0] + [len(p["vertices"]) for p in parts])[:-1]
+
+    def cat(key, fill):
+        items = [p[key] for p in parts]
         if all(x is None for x in items):
             return None
         return np.concatenate([fill(p) if x is None else x for p, x in zip(parts, items)])
 
-    verts = np.concatenate([p[0] for p in parts])
-    faces = np.concatenate([p[2] + o for p, o in zip(parts, offsets)])
-    normals = cat(1, lambda p: vertex_normals(p[0], p[2]))
-    colors = cat(3, lambda p: np.full((len(p[0]), 4), 255, np.uint8))
-    uv = cat(4, lambda p: np.zeros((len(p[0]), 2), np.float32))
-    width = max(p[5].shape[1] for p in parts)
-    jts = np.concatenate([np.pad(p[5], ((0, 0), (0, width - p[5].shape[1]))) for p in parts])
-    wts = np.concatenate([np.pad(p[6], ((0, 0), (0, width - p[6].shape[1]))) for p in parts])
-    return verts, normals, faces, colors, uv, jts, wts
+    verts = np.concatenate([p["vertices"] for p in parts])
+    faces = np.concatenate([p["faces"] + o for p, o in zip(parts, offsets)])
+    normals = cat("normals", lambda p: vertex_normals(p["vertices"], p["faces"]))
+    colors = cat("colors", lambda p: np.full((len(p["vertices"]), 4), 255, np.uint8))
+    uv = cat("uv", lambda p: np.zeros((len(p["vertices"]), 2), np.float32))
+    jts = np.concatenate([p["joints"] for p in parts])
+    wts = np.concatenate([p["weights"] for p in parts])
+    part = np.repeat(np.arange(len(parts)), [len(p["vertices"]) for p in parts])
+    return verts, normals, faces, colors, uv, jts, wts, part
 
 
-def _read_material(d: _Doc, gmesh: gl.Mesh):
-    """(texture (H, W, C) uint8 or None, base colour factor) of the first primitive."""
-    mat_index = gmesh.primitives[0].material
+def _read_material(d: _Doc, mat_index: int | None) -> Look:
+    """The base-colour texture (H, W, C) uint8 or None and factor of a material."""
     if mat_index is None:
-        return None, (1.0, 1.0, 1.0, 1.0)
+        return Look(None)
     try:
         mat = d.doc.materials[mat_index]
     except IndexError:
         raise d.fail(f"material {mat_index} does not exist") from None
     pbr = mat.pbrMetallicRoughness
     if pbr is None:
-        return None, (1.0, 1.0, 1.0, 1.0)
+        return Look(None)
     factor = tuple(float(x) for x in (pbr.baseColorFactor or (1.0, 1.0, 1.0, 1.0)))
     if pbr.baseColorTexture is None:
-        return None, factor
+        return Look(None, factor)
     try:
         source = d.doc.textures[pbr.baseColorTexture.index].source
         image = d.doc.images[source]
@@ -746,7 +824,7 @@ def _read_material(d: _Doc, gmesh: gl.Mesh):
     else:
         warnings.warn(f"{d.name}: external texture {image.uri!r} not loaded", GltfWarning,
                       stacklevel=4)
-        return None, factor
+        return Look(None, factor)
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -754,7 +832,7 @@ def _read_material(d: _Doc, gmesh: gl.Mesh):
         img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
     except (UnidentifiedImageError, OSError) as exc:
         raise d.fail(f"base-colour image {source} cannot be decoded ({exc})") from None
-    return np.asarray(img, np.uint8), factor
+    return Look(np.asarray(img, np.uint8), factor)
 
 
 # --------------------------------------------------------------------------- animation

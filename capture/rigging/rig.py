@@ -148,24 +148,71 @@ def load_mesh(path) -> _Input:
     import trimesh
 
     try:
-        loaded = trimesh.load(path, force="mesh", process=False)
+        scene = trimesh.load(path, force="scene", process=False)
+        geoms = [g for g in scene.dump(concatenate=False) if isinstance(g, trimesh.Trimesh) and len(g.faces)]
     except Exception as exc:  # trimesh raises many types for bad files
         raise RigError(f"{path}: cannot read a triangle mesh ({exc})") from None
-    v = np.asarray(loaded.vertices, np.float64)
-    f = np.asarray(loaded.faces, np.int64)
-    if len(v) == 0 or len(f) == 0:
+    if not geoms:
         raise RigError(f"{path}: the file holds no triangles")
-    colors = uv = texture = None
-    visual = getattr(loaded, "visual", None)
+    return _from_parts([_part(g) for g in geoms], path.name)
+
+
+def _part(mesh) -> dict:
+    """One trimesh geometry's arrays and material (as :class:`avatars.materials.Look`)."""
+    from avatars.materials import Look
+
+    out = {"vertices": np.asarray(mesh.vertices, np.float64), "faces": np.asarray(mesh.faces, np.int64),
+           "colors": None, "uv": None, "look": Look(None), "key": None}
+    visual = getattr(mesh, "visual", None)
     if visual is not None and getattr(visual, "kind", None) == "vertex":
-        colors = np.asarray(visual.vertex_colors, np.uint8)
+        out["colors"] = np.asarray(visual.vertex_colors, np.uint8)
     elif visual is not None and getattr(visual, "kind", None) == "texture" and visual.uv is not None:
         uv = np.asarray(visual.uv, np.float64).copy()
-        uv[:, 1] = 1.0 - uv[:, 1]                  # OBJ/PLY origin bottom-left -> glTF top-left
-        image = getattr(getattr(visual, "material", None), "image", None)
+        uv[:, 1] = 1.0 - uv[:, 1]                  # OBJ/PLY/trimesh origin bottom-left -> glTF top-left
+        out["uv"] = uv
+        material = getattr(visual, "material", None)
+        # glTF materials (PBR): base-colour texture and factor; OBJ's: the diffuse map.
+        image = getattr(material, "baseColorTexture", None) or getattr(material, "image", None)
+        factor = getattr(material, "baseColorFactor", None)
+        factor = (1.0, 1.0, 1.0, 1.0) if factor is None else tuple(float(x) / 255.0 for x in factor)
+        texture = None
         if image is not None:
-            texture = np.asarray(image.convert("RGBA"), np.uint8)
-    return _Input(v, f, None, colors, uv, texture, source=path.name)
+            texture = np.asarray(image.convert("RGBA" if "A" in image.getbands() else "RGB"), np.uint8)
+        out["look"], out["key"] = Look(texture, factor), id(material)
+    return out
+
+
+def _from_parts(parts: list[dict], source: str) -> _Input:
+    """One input mesh from a file's geometries, their materials made one
+    (:func:`avatars.materials.combine_looks`)."""
+    from avatars.materials import combine_looks
+
+    sizes = [len(p["vertices"]) for p in parts]
+    offsets = np.cumsum([0] + sizes)[:-1]
+    v = np.concatenate([p["vertices"] for p in parts])
+    f = np.concatenate([p["faces"] + o for p, o in zip(parts, offsets)])
+    pick = (lambda key, fill: None if all(p[key] is None for p in parts)   # noqa: E731
+            else np.concatenate([fill(n) if p[key] is None else p[key] for p, n in zip(parts, sizes)]))
+    colors = pick("colors", lambda n: np.full((n, 4), 255, np.uint8))
+    uv = pick("uv", lambda n: np.zeros((n, 2)))
+    looks, index = [], {}
+    for p in parts:
+        if p["key"] not in index:
+            index[p["key"]] = len(looks)
+            looks.append(p["look"])
+    if len(looks) == 1:
+        look = looks[0]
+        texture = look.texture if uv is not None else None
+        return _Input(v, f, None, colors, uv, texture, look.factor, source=source)
+    vertex_look = np.repeat([index[p["key"]] for p in parts], sizes)
+    combined = combine_looks(looks, vertex_look, uv, colors)
+    if combined.wrapped:
+        import warnings
+
+        warnings.warn(f"{source}: {combined.wrapped} texture coordinates outside [0, 1] (a tiling "
+                      f"texture) were wrapped into one atlas tile", UserWarning, stacklevel=3)
+    new_uv = None if combined.uv is None else combined.uv.astype(np.float64)
+    return _Input(v, f, None, combined.colors, new_uv, combined.texture, combined.base_color, source=source)
 
 
 def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:

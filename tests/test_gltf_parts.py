@@ -1,0 +1,313 @@
+"""Characters made of several meshes and materials (body, clothes, hair, eyes as
+separate skinned nodes and primitives), read as one avatar that shows and moves as the
+file does. The files are built here, byte by byte, with pygltflib."""
+
+import io
+import warnings
+
+import numpy as np
+import pygltflib as gl
+import pytest
+from PIL import Image
+from scipy.spatial.transform import Rotation
+
+from avatars import gltf
+from avatars.srgb import linear_to_srgb, srgb_to_linear
+from motions import forward_kinematics
+
+REST_T = np.array([[0.0, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.5, 0.0]])
+REST_R = Rotation.from_euler("z", [[0.0], [20.0], [-10.0]], degrees=True)
+
+
+class _Doc:
+    def __init__(self):
+        self.doc = gl.GLTF2(asset=gl.Asset(version="2.0"), scene=0, scenes=[gl.Scene(nodes=[])])
+        self.blob = bytearray()
+
+    def accessor(self, array, component, kind):
+        array = np.ascontiguousarray(array)
+        while len(self.blob) % 4:
+            self.blob.append(0)
+        self.doc.bufferViews.append(gl.BufferView(buffer=0, byteOffset=len(self.blob), byteLength=array.nbytes))
+        self.blob += array.tobytes()
+        extra = {}
+        if kind == "VEC3" and component == 5126 and array.ndim == 2 and array.shape[1] == 3:
+            extra = {"min": array.min(0).tolist(), "max": array.max(0).tolist()}
+        self.doc.accessors.append(gl.Accessor(bufferView=len(self.doc.bufferViews) - 1, componentType=component,
+                                              count=len(array), type=kind, **extra))
+        return len(self.doc.accessors) - 1
+
+    def image(self, pixels):
+        png = io.BytesIO()
+        Image.fromarray(pixels).save(png, format="PNG")
+        data = png.getvalue()
+        while len(self.blob) % 4:
+            self.blob.append(0)
+        self.doc.bufferViews.append(gl.BufferView(buffer=0, byteOffset=len(self.blob), byteLength=len(data)))
+        self.blob += data
+        self.doc.images.append(gl.Image(bufferView=len(self.doc.bufferViews) - 1, mimeType="image/png"))
+        self.doc.textures.append(gl.Texture(source=len(self.doc.images) - 1))
+        return len(self.doc.textures) - 1
+
+    def material(self, factor, texture=None):
+        pbr = gl.PbrMetallicRoughness(baseColorFactor=list(factor))
+        if texture is not None:
+            pbr.baseColorTexture = gl.TextureInfo(index=texture)
+        self.doc.materials.append(gl.Material(pbrMetallicRoughness=pbr))
+        return len(self.doc.materials) - 1
+
+    def primitive(self, v, joints, weights, faces, material=None, uv=None):
+        attrs = gl.Attributes(POSITION=self.accessor(np.asarray(v, np.float32), 5126, "VEC3"),
+                              JOINTS_0=self.accessor(np.asarray(joints, np.uint16), 5123, "VEC4"),
+                              WEIGHTS_0=self.accessor(np.asarray(weights, np.float32), 5126, "VEC4"))
+        if uv is not None:
+            attrs.TEXCOORD_0 = self.accessor(np.asarray(uv, np.float32), 5126, "VEC2")
+        return gl.Primitive(attributes=attrs, indices=self.accessor(np.asarray(faces, np.uint32).ravel(), 5125,
+                                                                    "SCALAR"), material=material)
+
+    def save(self, path):
+        self.doc.buffers.append(gl.Buffer(byteLength=len(self.blob)))
+        self.doc.set_binary_blob(bytes(self.blob))
+        self.doc.save_binary(str(path))
+        return path
+
+
+def _chain(d: _Doc, rotations: Rotation = REST_R) -> list[int]:
+    """Three joint nodes root -> mid -> tip, added to the scene; their indices."""
+    base = len(d.doc.nodes)
+    for k in range(3):
+        d.doc.nodes.append(gl.Node(name=f"j{k}", translation=REST_T[k].tolist(),
+                                   rotation=rotations[k].as_quat().tolist(),
+                                   children=[base + k + 1] if k < 2 else []))
+    d.doc.scenes[0].nodes.append(base)
+    return [base, base + 1, base + 2]
+
+
+def _world(rotations: Rotation) -> np.ndarray:
+    """(3, 4, 4) world matrices of the chain for local rotations (3 quaternions)."""
+    out, m = [], np.eye(4)
+    for k in range(3):
+        local = np.eye(4)
+        local[:3, :3] = rotations[k].as_matrix()
+        local[:3, 3] = REST_T[k]
+        m = m @ local
+        out.append(m)
+    return np.stack(out)
+
+
+def _strip(n=6, x=0.1, rng=None):
+    """A strip of 2n vertices up the chain (y 0-1.2 m), its triangles, and per vertex two
+    influences blending the joints below and above."""
+    y = np.linspace(0.0, 1.2, n)
+    v = np.concatenate([np.c_[np.full(n, -x), y, np.zeros(n)], np.c_[np.full(n, x), y, np.zeros(n)]])
+    f = np.array([[i, i + n, i + 1] for i in range(n - 1)] + [[i + 1, i + n, i + n + 1] for i in range(n - 1)])
+    s = np.clip(v[:, 1] / 0.5, 0.0, 2.0)
+    lo = np.minimum(np.floor(s), 1).astype(int)
+    t = s - lo
+    joints = np.c_[lo, lo + 1, np.zeros((len(v), 2), int)]
+    weights = np.c_[1 - t, t, np.zeros((len(v), 2))]
+    return v, f, joints, weights
+
+
+def _skin(d, joint_nodes, bind_world):
+    ibm = np.linalg.inv(bind_world).transpose(0, 2, 1).astype(np.float32)
+    d.doc.skins.append(gl.Skin(joints=joint_nodes, inverseBindMatrices=d.accessor(ibm.reshape(-1, 16), 5126, "MAT4")))
+    return len(d.doc.skins) - 1
+
+
+def _texture_pixels():
+    rng = np.random.default_rng(3)
+    return rng.integers(0, 256, (4, 8, 3), dtype=np.uint8)
+
+
+def _character(path, tiling=False):
+    """Body (two primitives: textured, and plain blue), hair (its own skin: two of the
+    joints, listed tip first, bound in another pose, sharing the body's textured
+    material), and a second character (another skeleton) that must be left out."""
+    d = _Doc()
+    chain = _chain(d)
+    rest_world = _world(REST_R)
+    tex = d.image(_texture_pixels())
+    textured = d.material((1.0, 0.5, 0.25, 1.0), tex)
+    blue = d.material((0.0, 0.0, 1.0, 1.0))
+    v, f, j, w = _strip()
+    # Texture coordinates at texel centres, so that the texel each vertex shows is known.
+    cols, rows = np.arange(len(v)) % 8, (np.arange(len(v)) // 8) % 4
+    uv = np.c_[(cols + 0.5) / 8, (rows + 0.5) / 4] + (np.c_[np.arange(len(v)) % 2, np.zeros(len(v))] if tiling else 0)
+    body_skin = _skin(d, chain, rest_world)
+    body = gl.Mesh(primitives=[d.primitive(v, j, w, f, textured, uv),
+                               d.primitive(v + [0, 0, 0.1], j, w, f, blue)])
+    # Hair: its own skin over [tip, mid], bound with the character turned 30 degrees and
+    # moved 0.2 m (an exporter's offset), its positions stored in that bind space.
+    offset = np.eye(4)
+    offset[:3, :3] = Rotation.from_euler("y", 30, degrees=True).as_matrix()
+    offset[:3, 3] = (0.2, 0.0, 0.0)
+    bind_world = offset @ rest_world
+    hv, hf, _, _ = _strip(4, 0.05)
+    hv = hv * [1, 0.3, 1] + [0, 0.8, 0.05]             # around the top joints, in the rest pose
+    s = np.clip(hv[:, 1] - 0.5, 0, 0.5) / 0.5
+    hw = np.c_[1 - s, s, np.zeros((len(hv), 2))]
+    hj = np.c_[np.ones(len(hv), int), np.full(len(hv), 2), np.zeros((len(hv), 2), int)]
+    hv_bind = hv @ offset[:3, :3].T + offset[:3, 3]
+    hair_skin = _skin(d, [chain[2], chain[1]], bind_world[[2, 1]])
+    hair_j = np.where(hj == 2, 0, 1)                  # indices into [tip, mid]
+    hair = gl.Mesh(primitives=[d.primitive(hv_bind, hair_j, hw, hf, textured, uv[:len(hv)])])
+    # Another character: its own one-joint skeleton.
+    d.doc.nodes.append(gl.Node(name="other", translation=[2.0, 0, 0]))
+    other = len(d.doc.nodes) - 1
+    d.doc.scenes[0].nodes.append(other)
+    moved = np.eye(4)
+    moved[0, 3] = 2.0
+    other_skin = _skin(d, [other], moved[None])
+    ov, of, oj, ow = _strip(3)
+    one = np.c_[np.ones(len(ov)), np.zeros((len(ov), 3))]
+    third = gl.Mesh(primitives=[d.primitive(ov + [2, 0, 0], np.zeros_like(oj), one, of, blue)])
+    d.doc.meshes += [body, hair, third]
+    for mesh, skin in ((0, body_skin), (1, hair_skin), (2, other_skin)):
+        d.doc.nodes.append(gl.Node(mesh=mesh, skin=skin))
+        d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    # One animation: the mid joint turns 40 degrees about x over a second.
+    times = d.accessor(np.array([0.0, 1.0], np.float32), 5126, "SCALAR")
+    keys = (REST_R[1] * Rotation.from_euler("x", [[0.0], [40.0]], degrees=True)).as_quat()
+    keys = Rotation.from_quat(keys).as_quat().astype(np.float32)
+    d.doc.animations.append(gl.Animation(name="bend", samplers=[gl.AnimationSampler(
+        input=times, output=d.accessor(keys, 5126, "VEC4"))], channels=[gl.AnimationChannel(
+            sampler=0, target=gl.AnimationChannelTarget(node=chain[1], path="rotation"))]))
+    d.save(path)
+    return {"body": (v, j, w, uv), "hair": (hv, hj, hw), "rest_world": rest_world, "keys": keys}
+
+
+def _expected_skinned(info, time):
+    """Body then hair vertices at ``time`` of the bend, by the glTF skinning formula
+    from the rest-pose positions (independent of avatars.gltf)."""
+    rot = list(REST_R.as_quat())
+    q = Rotation.from_quat(info["keys"])
+    rot[1] = (q[0] * Rotation.from_rotvec(time * (q[0].inv() * q[1]).as_rotvec())).as_quat()
+    world = _world(Rotation.from_quat(rot))
+    skin = world @ np.linalg.inv(info["rest_world"])
+    out = []
+    for v, j, w in (info["body"][:3], (info["body"][0] + [0, 0, 0.1],) + info["body"][1:3], info["hair"]):
+        m = np.einsum("vk,vkij->vij", w, skin[j])
+        out.append(np.einsum("vij,vj->vi", m[:, :3, :3], v) + m[:, :3, 3])
+    return np.concatenate(out)
+
+
+def _skinned(avatar, clip, time):
+    rot, root = clip.sample(np.array([time]))
+    g = forward_kinematics(avatar.skeleton, rot, root)[0] @ avatar.mesh.inverse_bind
+    m = np.einsum("vk,vkij->vij", avatar.mesh.weights.astype(float), g[avatar.mesh.joints.astype(int)])
+    return np.einsum("vij,vj->vi", m[:, :3, :3], avatar.mesh.vertices.astype(float)) + m[:, :3, 3]
+
+
+def test_every_mesh_of_the_character_is_read_and_moves_with_its_own_skin(tmp_path, gltf_validator):
+    info = _character(tmp_path / "character.glb")
+    with pytest.warns(gltf.GltfWarning, match="1 of 3 skinned mesh nodes belong to another skeleton than node 4"):
+        avatar, clips = gltf.read(tmp_path / "character.glb")
+    assert list(avatar.skeleton.names) == ["j0", "j1", "j2"]
+    n_body, n_hair = len(info["body"][0]), len(info["hair"][0])
+    assert avatar.mesh.vertex_count == 2 * n_body + n_hair          # the other character left out
+    assert avatar.meta["import"]["meshes_merged"] == 2
+    for t in (0.0, 0.5, 1.0):
+        err = np.abs(_skinned(avatar, clips[0], t) - _expected_skinned(info, t)).max()
+        assert err < 1e-5, (t, err)
+    out = gltf.write(tmp_path / "merged.glb", avatar, clips)
+    gltf_validator(out)
+
+
+def _shown(mesh) -> np.ndarray:
+    """(V, 3) sRGB each vertex shows: its texel (nearest) times factor and colour."""
+    rgb = np.ones((mesh.vertex_count, 3))
+    if mesh.texture is not None:
+        h, w = mesh.texture.shape[:2]
+        col = np.clip((mesh.uv[:, 0] * w).astype(int), 0, w - 1)
+        row = np.clip((mesh.uv[:, 1] * h).astype(int), 0, h - 1)
+        rgb = srgb_to_linear(mesh.texture[row, col, :3] / 255.0)
+    rgb = rgb * np.asarray(mesh.base_color[:3])
+    if mesh.colors is not None:
+        rgb = rgb * srgb_to_linear(mesh.colors[:, :3] / 255.0)
+    return np.round(linear_to_srgb(rgb) * 255)
+
+
+def test_each_part_keeps_its_material_in_one_texture(tmp_path, gltf_validator):
+    info = _character(tmp_path / "character.glb")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gltf.GltfWarning)
+        avatar, _ = gltf.read(tmp_path / "character.glb")
+    mesh = avatar.mesh
+    assert avatar.meta["import"]["materials_combined"] == 2
+    assert mesh.texture is not None and mesh.base_color == (1.0, 1.0, 1.0, 1.0)
+    # The textured parts show their texel times (1, 0.5, 0.25) in linear light.
+    pixels = _texture_pixels()
+    v, _, _, uv = info["body"]
+    texel = pixels[(uv[:, 1] * 4).astype(int), (uv[:, 0] * 8).astype(int)] / 255.0
+    want = np.round(linear_to_srgb(srgb_to_linear(texel) * [1.0, 0.5, 0.25]) * 255)
+    shown = _shown(mesh)
+    n = len(v)
+    assert np.abs(shown[:n] - want).max() <= 1
+    hair_uv = uv[:len(info["hair"][0])]
+    hair_texel = pixels[(hair_uv[:, 1] * 4).astype(int), (hair_uv[:, 0] * 8).astype(int)] / 255.0
+    assert np.abs(shown[2 * n:] - np.round(linear_to_srgb(srgb_to_linear(hair_texel) * [1, 0.5, 0.25]) * 255)).max() <= 1
+    # The plain primitive shows its blue, though it has no texture coordinates of its own.
+    assert np.array_equal(shown[n:2 * n], np.tile([0, 0, 255], (n, 1)))
+    # Bilinear filtering at a vertex reads its own texel: texels around it are the same.
+    h, w = mesh.texture.shape[:2]
+    for du, dv in ((0.4, 0), (-0.4, 0), (0, 0.4), (0, -0.4)):
+        col = np.clip(((mesh.uv[:n, 0] * w) + du).astype(int), 0, w - 1)
+        row = np.clip(((mesh.uv[:n, 1] * h) + dv).astype(int), 0, h - 1)
+        assert np.array_equal(mesh.texture[row, col], mesh.texture[(mesh.uv[:n, 1] * h).astype(int),
+                                                                   (mesh.uv[:n, 0] * w).astype(int)])
+    gltf_validator(gltf.write(tmp_path / "merged.glb", avatar))
+
+
+def test_materials_without_textures_become_vertex_colours(tmp_path):
+    d = _Doc()
+    chain = _chain(d)
+    skin = _skin(d, chain, _world(REST_R))
+    v, f, j, w = _strip()
+    red, grey = d.material((1.0, 0.0, 0.0, 1.0)), d.material((0.5, 0.5, 0.5, 1.0))
+    d.doc.meshes.append(gl.Mesh(primitives=[d.primitive(v, j, w, f, red), d.primitive(v + [0, 0, 0.1], j, w, f, grey)]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    avatar, _ = gltf.read(d.save(tmp_path / "plain.glb"))
+    n = len(v)
+    assert avatar.mesh.texture is None
+    assert np.array_equal(avatar.mesh.colors[:n], np.tile([255, 0, 0, 255], (n, 1)))
+    assert np.array_equal(avatar.mesh.colors[n:], np.tile([188, 188, 188, 255], (n, 1)))   # linear 0.5
+
+
+def test_tiling_texture_coordinates_are_wrapped_and_said(tmp_path):
+    _character(tmp_path / "tiling.glb", tiling=True)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", gltf.GltfWarning)
+        avatar, _ = gltf.read(tmp_path / "tiling.glb")
+    assert any("texture coordinates outside [0, 1]" in str(w.message) for w in said)
+    assert avatar.meta["import"]["texture_coordinates_wrapped"] > 0
+    assert ((avatar.mesh.uv >= 0) & (avatar.mesh.uv <= 1)).all()
+
+
+def test_a_static_file_of_several_textured_meshes_keeps_every_texture(tmp_path):
+    # What `avatar rig` reads from an unrigged GLB: a red textured box, and a green one
+    # with a base-colour factor of 0.5, as one mesh with one texture.
+    import trimesh
+    from trimesh.visual import TextureVisuals
+    from trimesh.visual.material import PBRMaterial
+
+    from capture.rigging.rig import load_mesh
+
+    boxes = []
+    for k, (rgb, factor) in enumerate((((255, 0, 0), (255, 255, 255, 255)), ((0, 255, 0), (128, 128, 128, 255)))):
+        box = trimesh.creation.box()
+        box.apply_translation([2.0 * k, 0, 0])
+        image = Image.fromarray(np.full((4, 4, 3), rgb, np.uint8))
+        box.visual = TextureVisuals(uv=np.full((len(box.vertices), 2), 0.5),
+                                    material=PBRMaterial(baseColorTexture=image, baseColorFactor=factor))
+        boxes.append(box)
+    trimesh.Scene(boxes).export(tmp_path / "static.glb")
+    loaded = load_mesh(tmp_path / "static.glb")
+    assert loaded.texture is not None and len(loaded.vertices) == 16
+    h, w = loaded.texture.shape[:2]
+    texel = loaded.texture[(loaded.uv[:, 1] * h).astype(int), (loaded.uv[:, 0] * w).astype(int)]
+    left = loaded.vertices[:, 0] < 1
+    assert np.array_equal(texel[left], np.tile([255, 0, 0], (left.sum(), 1)))
+    green = round(float(linear_to_srgb(128 / 255)) * 255)          # 188: the factor is linear
+    assert np.array_equal(texel[~left], np.tile([0, green, 0], ((~left).sum(), 1)))
