@@ -13,12 +13,14 @@ skeleton are applied, node scales are baked into the rest pose, and the mesh is
 re-bound so that its stored vertices are what the rest pose shows (the skinned
 result is unchanged wherever a vertex's bones keep their bind-pose arrangement in the
 rest pose, as in the Khronos samples; linear blending cannot carry a bind pose that
-differs joint by joint exactly into another pose). Weights that do not sum to 1 are renormalised, as Blender does.
-A character made of several skinned meshes (body, clothes, hair, eyes) is read as one:
-every skinned mesh node whose skin's joints hang from the same top node as the first
-one's, on the union of their joints, each mesh re-bound by its own skin (others, a
-second character, are left out with a warning). Primitives with different materials
-get one texture (:mod:`avatars.materials`). What was changed on import is recorded in
+differs joint by joint exactly into another pose). Weights that do not sum to 1 are
+renormalised, as Blender does. A character made of several skinned meshes (body,
+clothes, hair, eyes) is read as one: every skinned mesh node whose skin's joints hang
+from the same top node as the first one's, on the union of their joints, each mesh
+re-bound by its own skin (others, a second character, are left out with a warning).
+Meshes without a skin under a joint node (glasses, a prop in the hand) are weighted 1
+to that joint. Primitives with different materials get one texture
+(:mod:`avatars.materials`). What was changed on import is recorded in
 ``avatar.meta["import"]``.
 
 Colour convention: ``SkinnedMesh.colors`` are sRGB bytes (what a camera records);
@@ -618,6 +620,35 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
             prims.append(prim)
             binds.append(own)
     ibm[np.isnan(ibm[:, 0, 0])] = np.eye(4)
+    # Meshes without a skin under a joint (glasses, a prop in the hand) move rigidly with
+    # it: their rest-pose positions, weighted 1 to the nearest joint above them.
+    attached, loose = 0, 0
+    for node_index, node in enumerate(doc.nodes):
+        if node.mesh is None or node.skin is not None:
+            continue
+        k = node_index
+        while k >= 0 and k not in pos_of_node:
+            k = int(node_parent[k])
+        if k < 0:
+            loose += 1
+            continue
+        m = world[node_index]
+        for prim in _read_primitives(d, doc.meshes[node.mesh], skinned=False):
+            prim["vertices"] = prim["vertices"] @ m[:3, :3].T + m[:3, 3]
+            if prim["normals"] is not None:
+                n = prim["normals"] @ np.linalg.inv(m[:3, :3])
+                prim["normals"] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+            if np.linalg.det(m[:3, :3]) < 0:
+                prim["faces"] = prim["faces"][:, ::-1].copy()
+            prim["joints"][:, 0] = pos_of_node[k]
+            prims.append(prim)
+            binds.append(None)                        # already where the rest pose shows it
+        attached += 1
+    if attached:
+        note["meshes_attached"] = attached
+    if loose:
+        warnings.warn(f"{d.name}: {loose} mesh nodes have no skin and hang from no joint of the "
+                      f"skeleton; they are left out", GltfWarning, stacklevel=3)
 
     renormalized = 0
     for prim in prims:
@@ -634,21 +665,23 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
                       f"that did not sum to 1", GltfWarning, stacklevel=3)
 
     rest_global = skeleton.rest_global
-    skin_worlds = [joint_world @ own for own in binds]
-    bind_error = max((float(np.abs(rest_global @ own - sw).max()) for own, sw in zip(binds, skin_worlds)),
+    skin_worlds = [None if own is None else joint_world @ own for own in binds]
+    bound = [(own, sw) for own, sw in zip(binds, skin_worlds) if own is not None]
+    bind_error = max((float(np.abs(rest_global @ own - sw).max()) for own, sw in bound),
                      default=0.0) if not plain else 0.0
-    rest_ok = all(float(np.abs(rest_global @ own - np.eye(4)).max()) < 1e-5 for own in binds)
+    rest_ok = all(float(np.abs(rest_global @ own - np.eye(4)).max()) < 1e-5 for own, _ in bound)
     if rebind and (not plain or not rest_ok):
         for prim, sw in zip(prims, skin_worlds):
-            prim["vertices"], prim["normals"] = _skin_rest(prim["vertices"], prim["normals"],
-                                                           prim["joints"], prim["weights"], sw)
+            if sw is not None:
+                prim["vertices"], prim["normals"] = _skin_rest(prim["vertices"], prim["normals"],
+                                                               prim["joints"], prim["weights"], sw)
         ibm = np.linalg.inv(rest_global)
         note["rebound"] = True
     elif not plain and bind_error > 1e-4:
         raise d.fail("node transforms must be baked to represent this skeleton; "
                      "read it with rebind=True")
-    elif len(merged) > 1 and not rest_ok:
-        raise d.fail("the skinned meshes are bound in different poses; read them with rebind=True")
+    elif (len(merged) > 1 or attached) and not rest_ok:
+        raise d.fail("the meshes are bound in different poses; read them with rebind=True")
 
     verts, normals, faces, colors, uv, jts, wts, part = _concatenate(prims)
     looks, keys = [], {}
@@ -731,28 +764,34 @@ def _top_influences(jts: np.ndarray, wts: np.ndarray):
     return normalize_weights(jts, wts)
 
 
-def _read_primitives(d: _Doc, gmesh: gl.Mesh) -> list[dict]:
+def _read_primitives(d: _Doc, gmesh: gl.Mesh, skinned: bool = True) -> list[dict]:
     """The triangle primitives of a mesh, each a dict of its arrays (``vertices``,
     ``normals``, ``faces``, ``colors``, ``uv``, ``joints``, ``weights``: None where the
-    primitive has none) and its ``material`` index."""
+    primitive has none) and its ``material`` index. ``skinned`` False: a mesh without a
+    skin, its vertices weighted 1 to joint 0 (influences in the file are ignored, as
+    glTF ignores them without a skin)."""
     parts = []
     for p_i, prim in enumerate(gmesh.primitives):
         mode = 4 if prim.mode is None else prim.mode
         if mode != 4:
             raise d.fail(f"mesh primitive {p_i} has mode {mode}; only triangles (4) are supported")
         a = prim.attributes
-        if a.POSITION is None or a.JOINTS_0 is None or a.WEIGHTS_0 is None:
+        if a.POSITION is None or (skinned and (a.JOINTS_0 is None or a.WEIGHTS_0 is None)):
             raise d.fail(f"mesh primitive {p_i} lacks POSITION, JOINTS_0 or WEIGHTS_0")
         v = d.accessor(a.POSITION).astype(np.float64)
         n = d.accessor(a.NORMAL).astype(np.float64) if a.NORMAL is not None else None
-        sets_j = [d.accessor(a.JOINTS_0)]
-        sets_w = [d.accessor(a.WEIGHTS_0)]
-        extra = getattr(a, "JOINTS_1", None), getattr(a, "WEIGHTS_1", None)
-        if extra[0] is not None and extra[1] is not None:
-            sets_j.append(d.accessor(extra[0]))
-            sets_w.append(d.accessor(extra[1]))
-        jt = np.concatenate(sets_j, 1).astype(np.int64)
-        wt = np.concatenate(sets_w, 1).astype(np.float64)
+        if skinned:
+            sets_j = [d.accessor(a.JOINTS_0)]
+            sets_w = [d.accessor(a.WEIGHTS_0)]
+            extra = getattr(a, "JOINTS_1", None), getattr(a, "WEIGHTS_1", None)
+            if extra[0] is not None and extra[1] is not None:
+                sets_j.append(d.accessor(extra[0]))
+                sets_w.append(d.accessor(extra[1]))
+            jt = np.concatenate(sets_j, 1).astype(np.int64)
+            wt = np.concatenate(sets_w, 1).astype(np.float64)
+        else:
+            jt = np.zeros((len(v), INFLUENCES), np.int64)
+            wt = np.tile(np.eye(1, INFLUENCES)[0], (len(v), 1))
         if len(jt) != len(v) or len(wt) != len(v):
             raise d.fail(f"mesh primitive {p_i}: {len(v)} positions but {len(jt)} joints and "
                          f"{len(wt)} weights")

@@ -7,7 +7,6 @@ import warnings
 
 import numpy as np
 import pygltflib as gl
-import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
@@ -162,10 +161,23 @@ def _character(path, tiling=False):
     ov, of, oj, ow = _strip(3)
     one = np.c_[np.ones(len(ov)), np.zeros((len(ov), 3))]
     third = gl.Mesh(primitives=[d.primitive(ov + [2, 0, 0], np.zeros_like(oj), one, of, blue)])
-    d.doc.meshes += [body, hair, third]
+    # Glasses: a mesh without a skin, a child of the tip joint; and a loose one at the
+    # scene's top, hanging from no joint, to be left out.
+    gv = np.array([[-0.05, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 0.05, 0.0]])
+    glasses = gl.Mesh(primitives=[gl.Primitive(attributes=gl.Attributes(
+        POSITION=d.accessor(gv.astype(np.float32), 5126, "VEC3")),
+        indices=d.accessor(np.array([0, 1, 2], np.uint32), 5125, "SCALAR"), material=blue)])
+    d.doc.meshes += [body, hair, third, glasses]
     for mesh, skin in ((0, body_skin), (1, hair_skin), (2, other_skin)):
         d.doc.nodes.append(gl.Node(mesh=mesh, skin=skin))
         d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    glasses_local = np.eye(4)
+    glasses_local[:3, :3] = Rotation.from_euler("y", 15, degrees=True).as_matrix()
+    glasses_local[:3, 3] = (0.0, 0.1, 0.1)
+    d.doc.nodes.append(gl.Node(mesh=3, matrix=glasses_local.T.ravel().tolist()))
+    d.doc.nodes[chain[2]].children.append(len(d.doc.nodes) - 1)
+    d.doc.nodes.append(gl.Node(mesh=3, translation=[5.0, 0, 0]))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
     # One animation: the mid joint turns 40 degrees about x over a second.
     times = d.accessor(np.array([0.0, 1.0], np.float32), 5126, "SCALAR")
     keys = (REST_R[1] * Rotation.from_euler("x", [[0.0], [40.0]], degrees=True)).as_quat()
@@ -174,7 +186,8 @@ def _character(path, tiling=False):
         input=times, output=d.accessor(keys, 5126, "VEC4"))], channels=[gl.AnimationChannel(
             sampler=0, target=gl.AnimationChannelTarget(node=chain[1], path="rotation"))]))
     d.save(path)
-    return {"body": (v, j, w, uv), "hair": (hv, hj, hw), "rest_world": rest_world, "keys": keys}
+    return {"body": (v, j, w, uv), "hair": (hv, hj, hw), "glasses": (gv, glasses_local), "rest_world": rest_world,
+            "keys": keys}
 
 
 def _expected_skinned(info, time):
@@ -189,6 +202,9 @@ def _expected_skinned(info, time):
     for v, j, w in (info["body"][:3], (info["body"][0] + [0, 0, 0.1],) + info["body"][1:3], info["hair"]):
         m = np.einsum("vk,vkij->vij", w, skin[j])
         out.append(np.einsum("vij,vj->vi", m[:, :3, :3], v) + m[:, :3, 3])
+    gv, local = info["glasses"]
+    m = world[2] @ local
+    out.append(gv @ m[:3, :3].T + m[:3, 3])
     return np.concatenate(out)
 
 
@@ -201,12 +217,17 @@ def _skinned(avatar, clip, time):
 
 def test_every_mesh_of_the_character_is_read_and_moves_with_its_own_skin(tmp_path, gltf_validator):
     info = _character(tmp_path / "character.glb")
-    with pytest.warns(gltf.GltfWarning, match="1 of 3 skinned mesh nodes belong to another skeleton than node 4"):
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", gltf.GltfWarning)
         avatar, clips = gltf.read(tmp_path / "character.glb")
+    said = [str(w.message) for w in said]
+    assert any("1 of 3 skinned mesh nodes belong to another skeleton than node 4" in m for m in said), said
+    assert any("1 mesh nodes have no skin and hang from no joint" in m for m in said), said
     assert list(avatar.skeleton.names) == ["j0", "j1", "j2"]
     n_body, n_hair = len(info["body"][0]), len(info["hair"][0])
-    assert avatar.mesh.vertex_count == 2 * n_body + n_hair          # the other character left out
-    assert avatar.meta["import"]["meshes_merged"] == 2
+    # The other character and the loose mesh left out, the glasses kept.
+    assert avatar.mesh.vertex_count == 2 * n_body + n_hair + 3
+    assert avatar.meta["import"]["meshes_merged"] == 2 and avatar.meta["import"]["meshes_attached"] == 1
     for t in (0.0, 0.5, 1.0):
         err = np.abs(_skinned(avatar, clips[0], t) - _expected_skinned(info, t)).max()
         assert err < 1e-5, (t, err)
@@ -246,9 +267,11 @@ def test_each_part_keeps_its_material_in_one_texture(tmp_path, gltf_validator):
     assert np.abs(shown[:n] - want).max() <= 1
     hair_uv = uv[:len(info["hair"][0])]
     hair_texel = pixels[(hair_uv[:, 1] * 4).astype(int), (hair_uv[:, 0] * 8).astype(int)] / 255.0
-    assert np.abs(shown[2 * n:] - np.round(linear_to_srgb(srgb_to_linear(hair_texel) * [1, 0.5, 0.25]) * 255)).max() <= 1
-    # The plain primitive shows its blue, though it has no texture coordinates of its own.
+    hair = slice(2 * n, 2 * n + len(hair_uv))
+    assert np.abs(shown[hair] - np.round(linear_to_srgb(srgb_to_linear(hair_texel) * [1, 0.5, 0.25]) * 255)).max() <= 1
+    # The plain primitive and the glasses show their blue, with no texture coordinates.
     assert np.array_equal(shown[n:2 * n], np.tile([0, 0, 255], (n, 1)))
+    assert np.array_equal(shown[hair.stop:], np.tile([0, 0, 255], (3, 1)))
     # Bilinear filtering at a vertex reads its own texel: texels around it are the same.
     h, w = mesh.texture.shape[:2]
     for du, dv in ((0.4, 0), (-0.4, 0), (0, 0.4), (0, -0.4)):
