@@ -36,6 +36,7 @@ import warnings
 from dataclasses import dataclass
 from io import BytesIO
 from pathlib import Path
+from urllib.parse import unquote
 
 import numpy as np
 import pygltflib as gl
@@ -267,6 +268,7 @@ class _Doc:
     doc: gl.GLTF2
     buffers: list[bytes]
     name: str
+    base: Path | None = None
 
     def fail(self, what: str) -> GltfError:
         return GltfError(f"{self.name}: {what}")
@@ -394,7 +396,7 @@ def _parse(data: bytes, name: str, base: Path | None) -> _Doc:
         else:
             if base is None:
                 raise GltfError(f"{name}: buffer {i} refers to external file {b.uri!r}")
-            target = (base / b.uri).resolve()
+            target = (base / unquote(b.uri)).resolve()
             try:
                 raw = target.read_bytes()
             except OSError as exc:
@@ -404,7 +406,7 @@ def _parse(data: bytes, name: str, base: Path | None) -> _Doc:
             raise GltfError(f"{name}: buffer {i} should have {b.byteLength} bytes, found "
                             f"{len(raw)} (truncated)")
         buffers.append(raw)
-    return _Doc(doc, buffers, name)
+    return _Doc(doc, buffers, name, base)
 
 
 def _local_matrix(node: gl.Node) -> np.ndarray:
@@ -683,13 +685,21 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
     elif (len(merged) > 1 or attached) and not rest_ok:
         raise d.fail("the meshes are bound in different poses; read them with rebind=True")
 
-    verts, normals, faces, colors, uv, jts, wts, part = _concatenate(prims)
     looks, keys = [], {}
     for prim in prims:
         key = prim["material"]
         if key not in keys:
             keys[key] = len(looks)
-            looks.append(_read_material(d, key))
+            look, tex_coord, transform = _read_material(d, key)
+            looks.append((look, tex_coord, transform))
+        look, tex_coord, transform = looks[keys[key]]
+        if look.texture is not None:
+            uv = prim["uv_sets"].get(tex_coord)
+            if uv is not None and transform is not None:
+                uv = (uv.astype(np.float64) @ transform[:2, :2].T + transform[:2, 2]).astype(np.float32)
+            prim["uv"] = uv
+    looks = [look for look, _, _ in looks]
+    verts, normals, faces, colors, uv, jts, wts, part = _concatenate(prims)
     vertex_look = np.array([keys[prim["material"]] for prim in prims])[part]
     if len(looks) == 1:
         texture, base_color = looks[0].texture, looks[0].factor
@@ -806,9 +816,11 @@ def _read_primitives(d: _Doc, gmesh: gl.Mesh, skinned: bool = True) -> list[dict
                 c = np.concatenate([c, np.ones((len(c), 1))], 1)
             c[:, :3] = linear_to_srgb(c[:, :3])
             c = np.round(np.clip(c, 0, 1) * 255).astype(np.uint8)
-        uv = d.accessor(a.TEXCOORD_0).astype(np.float32) if a.TEXCOORD_0 is not None else None
-        parts.append({"vertices": v, "normals": n, "faces": f.reshape(-1, 3), "colors": c, "uv": uv,
-                      "joints": jt, "weights": wt, "material": prim.material})
+        uv_sets = {k: d.accessor(getattr(a, f"TEXCOORD_{k}")).astype(np.float32) for k in (0, 1)
+                   if getattr(a, f"TEXCOORD_{k}", None) is not None}
+        parts.append({"vertices": v, "normals": n, "faces": f.reshape(-1, 3), "colors": c,
+                      "uv": uv_sets.get(0), "uv_sets": uv_sets, "joints": jt, "weights": wt,
+                      "material": prim.material})
     if not parts:
         raise d.fail("the skinned mesh has no primitives")
     return parts
@@ -836,20 +848,39 @@ def _concatenate(parts: list[dict]):
     return verts, normals, faces, colors, uv, jts, wts, part
 
 
-def _read_material(d: _Doc, mat_index: int | None) -> Look:
-    """The base-colour texture (H, W, C) uint8 or None and factor of a material."""
+def _uv_transform(info) -> tuple[int, np.ndarray | None]:
+    """The texture-coordinate set a texture reference reads and its
+    ``KHR_texture_transform`` (3, 3) matrix (None: none), as the extension defines it:
+    translation x rotation x scale applied to (u, v, 1)."""
+    tex_coord = int(info.texCoord or 0)
+    ext = (info.extensions or {}).get("KHR_texture_transform")
+    if not ext:
+        return tex_coord, None
+    ox, oy = ext.get("offset", (0.0, 0.0))
+    sx, sy = ext.get("scale", (1.0, 1.0))
+    r = float(ext.get("rotation", 0.0))
+    t = np.array([[1.0, 0.0, ox], [0.0, 1.0, oy], [0.0, 0.0, 1.0]])
+    rot = np.array([[np.cos(r), np.sin(r), 0.0], [-np.sin(r), np.cos(r), 0.0], [0.0, 0.0, 1.0]])
+    return int(ext.get("texCoord", tex_coord)), t @ rot @ np.diag([sx, sy, 1.0])
+
+
+def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarray | None]:
+    """A material's base colour: its :class:`Look` (texture (H, W, C) uint8 or None, and
+    factor), and the texture-coordinate set and transform its texture reads
+    (:func:`_uv_transform`)."""
     if mat_index is None:
-        return Look(None)
+        return Look(None), 0, None
     try:
         mat = d.doc.materials[mat_index]
     except IndexError:
         raise d.fail(f"material {mat_index} does not exist") from None
     pbr = mat.pbrMetallicRoughness
     if pbr is None:
-        return Look(None)
+        return Look(None), 0, None
     factor = tuple(float(x) for x in (pbr.baseColorFactor or (1.0, 1.0, 1.0, 1.0)))
     if pbr.baseColorTexture is None:
-        return Look(None, factor)
+        return Look(None, factor), 0, None
+    tex_coord, transform = _uv_transform(pbr.baseColorTexture)
     try:
         source = d.doc.textures[pbr.baseColorTexture.index].source
         image = d.doc.images[source]
@@ -861,9 +892,15 @@ def _read_material(d: _Doc, mat_index: int | None) -> Look:
     elif image.uri and image.uri.startswith("data:"):
         raw = base64.b64decode(image.uri.split(",", 1)[1])
     else:
-        warnings.warn(f"{d.name}: external texture {image.uri!r} not loaded", GltfWarning,
-                      stacklevel=4)
-        return Look(None, factor)
+        try:
+            if d.base is None:
+                raise OSError("no folder to read it from")
+            raw = (d.base / unquote(image.uri or "")).read_bytes()
+        except OSError as exc:
+            warnings.warn(f"{d.name}: external texture {image.uri!r} cannot be read "
+                          f"({getattr(exc, 'strerror', None) or exc}); the base colour is left out",
+                          GltfWarning, stacklevel=4)
+            return Look(None, factor), 0, None
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -871,7 +908,7 @@ def _read_material(d: _Doc, mat_index: int | None) -> Look:
         img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
     except (UnidentifiedImageError, OSError) as exc:
         raise d.fail(f"base-colour image {source} cannot be decoded ({exc})") from None
-    return Look(np.asarray(img, np.uint8), factor)
+    return Look(np.asarray(img, np.uint8), factor), tex_coord, transform
 
 
 # --------------------------------------------------------------------------- animation

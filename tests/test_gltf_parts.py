@@ -334,3 +334,61 @@ def test_a_static_file_of_several_textured_meshes_keeps_every_texture(tmp_path):
     assert np.array_equal(texel[left], np.tile([255, 0, 0], (left.sum(), 1)))
     green = round(float(linear_to_srgb(128 / 255)) * 255)          # 188: the factor is linear
     assert np.array_equal(texel[~left], np.tile([0, green, 0], ((~left).sum(), 1)))
+
+
+def _two_colour_file(path, *, transform=None, tex_coord=0, external=None):
+    """One skinned strip with a texture red on its left half and green on its right; the
+    first texture-coordinate set points at red, the second at green."""
+    d = _Doc()
+    chain = _chain(d)
+    skin = _skin(d, chain, _world(REST_R))
+    pixels = np.zeros((2, 4, 3), np.uint8)
+    pixels[:, :2] = (255, 0, 0)
+    pixels[:, 2:] = (0, 255, 0)
+    tex = d.image(pixels)
+    mat = d.material((1.0, 1.0, 1.0, 1.0), tex)
+    info = d.doc.materials[mat].pbrMetallicRoughness.baseColorTexture
+    info.texCoord = tex_coord
+    if transform is not None:
+        info.extensions = {"KHR_texture_transform": transform}
+        d.doc.extensionsUsed = ["KHR_texture_transform"]
+    v, f, j, w = _strip()
+    prim = d.primitive(v, j, w, f, mat, np.tile([0.25, 0.5], (len(v), 1)))
+    prim.attributes.TEXCOORD_1 = d.accessor(np.tile([0.75, 0.5], (len(v), 1)).astype(np.float32), 5126, "VEC2")
+    d.doc.meshes.append(gl.Mesh(primitives=[prim]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    if external is not None:
+        png = io.BytesIO()
+        Image.fromarray(pixels).save(png, format="PNG")
+        (path.parent / external).write_bytes(png.getvalue())
+        d.doc.images[0] = gl.Image(uri=external.replace(" ", "%20"))
+    return d.save(path)
+
+
+def _colour_of_first_vertex(path):
+    avatar, _ = gltf.read(path)
+    return tuple(int(x) for x in _shown(avatar.mesh)[0])
+
+
+def test_texture_transform_and_the_second_coordinate_set_are_honoured(tmp_path):
+    assert _colour_of_first_vertex(_two_colour_file(tmp_path / "plain.glb")) == (255, 0, 0)
+    assert _colour_of_first_vertex(_two_colour_file(tmp_path / "set1.glb", tex_coord=1)) == (0, 255, 0)
+    # u' = 0.5 + 0.5 u: the red quarter moves into the green half.
+    moved = _two_colour_file(tmp_path / "moved.glb", transform={"offset": [0.5, 0.0], "scale": [0.5, 1.0]})
+    assert _colour_of_first_vertex(moved) == (0, 255, 0)
+    # Turned a quarter about the origin: (u, v) -> (v, -u) per the extension's matrix.
+    turned = _two_colour_file(tmp_path / "turned.glb", transform={"rotation": np.pi / 2, "offset": [0.25, 1.0]})
+    avatar, _ = gltf.read(turned)
+    assert np.allclose(avatar.mesh.uv[0], [0.25 + 0.5, 1.0 - 0.25], atol=1e-6)
+
+
+def test_an_external_texture_is_read_from_beside_the_file(tmp_path):
+    path = _two_colour_file(tmp_path / "external.glb", external="skin tex.png")
+    assert _colour_of_first_vertex(path) == (255, 0, 0)
+    (tmp_path / "skin tex.png").unlink()
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", gltf.GltfWarning)
+        avatar, _ = gltf.read(path)
+    assert avatar.mesh.texture is None
+    assert any("external texture 'skin%20tex.png' cannot be read" in str(w.message) for w in said)
