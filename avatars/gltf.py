@@ -46,7 +46,7 @@ from motions.atomic import write_bytes
 from motions.skeleton import sanitize_name
 
 from .avatar import Avatar
-from .materials import Look, combine_looks
+from .materials import Look, combine_looks, mask_cutoff
 from .mesh import INFLUENCES, WEIGHT_SUM_TOLERANCE, SkinnedMesh, normalize_weights, vertex_normals
 from .srgb import linear_to_srgb, srgb_to_linear
 
@@ -160,7 +160,10 @@ def _build(avatar: Avatar, clips, extensions: dict | None = None, images=()) -> 
         doc.samplers.append(gl.Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
         doc.textures.append(gl.Texture(sampler=0, source=0))
         pbr.baseColorTexture = gl.TextureInfo(index=0)
-    doc.materials.append(gl.Material(name="skin", pbrMetallicRoughness=pbr, doubleSided=False))
+    material = gl.Material(name="skin", pbrMetallicRoughness=pbr, doubleSided=False)
+    if mesh.alpha_cutoff is not None:
+        material.alphaMode, material.alphaCutoff = "MASK", mesh.alpha_cutoff
+    doc.materials.append(material)
     for image in images:                  # extra images (a thumbnail), each with a texture
         image = _image_array(image)
         doc.images.append(gl.Image(bufferView=buf.view(_png_bytes(image)), mimeType="image/png"))
@@ -705,17 +708,23 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
         texture, base_color = looks[0].texture, looks[0].factor
         if uv is None:
             texture = None
+        cutoff, approximated = mask_cutoff(looks)
     else:
         look = combine_looks(looks, vertex_look, uv, colors)
         uv, colors, texture, base_color = look.uv, look.colors, look.texture, look.base_color
+        cutoff, approximated = look.alpha_cutoff, look.approximated
         note["materials_combined"] = len(looks)
         if look.wrapped:
             note["texture_coordinates_wrapped"] = look.wrapped
             warnings.warn(f"{d.name}: {look.wrapped} texture coordinates outside [0, 1] (a tiling "
                           f"texture) were wrapped into one atlas tile; triangles across a tile's "
                           f"border show the wrong texels", GltfWarning, stacklevel=3)
+    if approximated:
+        note["alpha_cutoff_approximated"] = cutoff
+        warnings.warn(f"{d.name}: blended transparency, or cut-outs with different cutoffs, drawn as "
+                      f"one cut-out at alpha {cutoff:g}", GltfWarning, stacklevel=3)
     mesh = SkinnedMesh(verts.astype(np.float32), faces, jts, wts, ibm, normals=normals,
-                       colors=colors, uv=uv, texture=texture, base_color=base_color)
+                       colors=colors, uv=uv, texture=texture, base_color=base_color, alpha_cutoff=cutoff)
     if ours:
         meta = doc.extras[EXTRAS_KEY].get("meta", {}) or {}
     else:
@@ -874,12 +883,16 @@ def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarra
         mat = d.doc.materials[mat_index]
     except IndexError:
         raise d.fail(f"material {mat_index} does not exist") from None
+    mode = mat.alphaMode or "OPAQUE"
+    if mode not in ("OPAQUE", "MASK", "BLEND"):
+        raise d.fail(f"material {mat_index}: alphaMode {mode!r} is not OPAQUE, MASK or BLEND")
+    cutoff = float(0.5 if mat.alphaCutoff is None else mat.alphaCutoff)
     pbr = mat.pbrMetallicRoughness
     if pbr is None:
-        return Look(None), 0, None
+        return Look(None, alpha_mode=mode, alpha_cutoff=cutoff), 0, None
     factor = tuple(float(x) for x in (pbr.baseColorFactor or (1.0, 1.0, 1.0, 1.0)))
     if pbr.baseColorTexture is None:
-        return Look(None, factor), 0, None
+        return Look(None, factor, mode, cutoff), 0, None
     tex_coord, transform = _uv_transform(pbr.baseColorTexture)
     try:
         source = d.doc.textures[pbr.baseColorTexture.index].source
@@ -900,7 +913,7 @@ def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarra
             warnings.warn(f"{d.name}: external texture {image.uri!r} cannot be read "
                           f"({getattr(exc, 'strerror', None) or exc}); the base colour is left out",
                           GltfWarning, stacklevel=4)
-            return Look(None, factor), 0, None
+            return Look(None, factor, mode, cutoff), 0, None
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -908,7 +921,7 @@ def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarra
         img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
     except (UnidentifiedImageError, OSError) as exc:
         raise d.fail(f"base-colour image {source} cannot be decoded ({exc})") from None
-    return Look(np.asarray(img, np.uint8), factor), tex_coord, transform
+    return Look(np.asarray(img, np.uint8), factor, mode, cutoff), tex_coord, transform
 
 
 # --------------------------------------------------------------------------- animation

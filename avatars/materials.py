@@ -15,7 +15,10 @@ clothes, hair, eyes). :func:`combine_looks` keeps what each part shows:
   are moved into its image's place. Texture coordinates outside [0, 1] (a tiling
   texture) are wrapped per vertex, which is exact only for triangles that do not cross
   a tile's border: :func:`combine_looks` counts such vertices so that the caller can
-  say so.
+  say so;
+- cut-outs (glTF ``MASK``: hair cards, eyelashes) keep their alpha and cutoff, the
+  opaque parts get alpha 1 (glTF ignores theirs); blended parts become cut-outs at 0.5
+  (:func:`mask_cutoff`).
 
 Written here: trimesh's ``material.pack`` packs too, but it multiplies base-colour
 factors into the sRGB values (a factor of 0.5 on full green gives 128 where a glTF
@@ -33,25 +36,44 @@ from .srgb import linear_to_srgb, srgb_to_linear
 
 @dataclass(frozen=True, eq=False)
 class Look:
-    """One part's material: ``texture`` (H, W, 3 or 4) uint8 sRGB or None, and the
-    base-colour ``factor`` (4,) linear RGBA."""
+    """One part's material: ``texture`` (H, W, 3 or 4) uint8 sRGB or None, the
+    base-colour ``factor`` (4,) linear RGBA, and glTF's ``alpha_mode`` ("OPAQUE": alpha
+    ignored, "MASK": cut out below ``alpha_cutoff``, "BLEND": blended)."""
 
     texture: np.ndarray | None
     factor: tuple = (1.0, 1.0, 1.0, 1.0)
+    alpha_mode: str = "OPAQUE"
+    alpha_cutoff: float = 0.5
+
+
+def mask_cutoff(looks: list[Look]) -> tuple[float | None, bool]:
+    """The one alpha cutoff a mesh of these looks is drawn with (None: opaque) and
+    whether it stands in for something else: blended transparency drawn as a cutout at
+    0.5 (the runtime sorts no transparent triangles), or masks with different cutoffs
+    (0.5 for all)."""
+    cut = {lk.alpha_cutoff if lk.alpha_mode == "MASK" else 0.5 for lk in looks if lk.alpha_mode != "OPAQUE"}
+    if not cut:
+        return None, False
+    blended = any(lk.alpha_mode == "BLEND" for lk in looks)
+    return (cut.pop(), blended) if len(cut) == 1 else (0.5, True)
 
 
 @dataclass(frozen=True, eq=False)
 class Combined:
     """What :func:`combine_looks` made: texture coordinates (V, 2) or None, vertex
     colours (V, 4) uint8 sRGB or None, the texture (H, W, C) uint8 or None, the base
-    colour factor that goes with them, and ``wrapped``: vertices whose texture
-    coordinates lay outside [0, 1] and were wrapped."""
+    colour factor that goes with them, the alpha cutoff (:func:`mask_cutoff`; the
+    opaque parts' alpha is set to 1, as glTF ignores it), whether that cutoff stands in
+    for blending or other cutoffs (``approximated``), and ``wrapped``: vertices whose
+    texture coordinates lay outside [0, 1] and were wrapped."""
 
     uv: np.ndarray | None
     colors: np.ndarray | None
     texture: np.ndarray | None
     base_color: tuple
     wrapped: int
+    alpha_cutoff: float | None = None
+    approximated: bool = False
 
 
 #: Side of the solid block an untextured part gets in a combined atlas (texels).
@@ -104,6 +126,11 @@ def combine_looks(looks: list[Look], vertex_look: np.ndarray, uv: np.ndarray | N
     size until it fits."""
     vertex_look = np.asarray(vertex_look, np.int64)
     n = len(vertex_look)
+    cutoff, approximated = mask_cutoff(looks)
+    opaque_look = np.array([lk.alpha_mode == "OPAQUE" for lk in looks])
+    if cutoff is not None and colors is not None:
+        colors = colors.copy()
+        colors[opaque_look[vertex_look], 3] = 255
     textured = [lk.texture is not None and uv is not None for lk in looks]
     if not any(textured):
         rgba = np.ones((n, 4))
@@ -111,12 +138,16 @@ def combine_looks(looks: list[Look], vertex_look: np.ndarray, uv: np.ndarray | N
             rgba[:, :3] = srgb_to_linear(colors[:, :3] / 255.0)
             rgba[:, 3] = colors[:, 3] / 255.0
         rgba *= np.array([lk.factor for lk in looks], np.float64)[vertex_look]
+        rgba[opaque_look[vertex_look], 3] = 1.0
         rgba[:, :3] = linear_to_srgb(np.clip(rgba[:, :3], 0.0, 1.0))
         out = np.round(np.clip(rgba, 0.0, 1.0) * 255).astype(np.uint8)
-        return Combined(uv, out, None, (1.0, 1.0, 1.0, 1.0), 0)
+        return Combined(uv, out, None, (1.0, 1.0, 1.0, 1.0), 0, cutoff, approximated)
     images = [_times_factor(lk.texture, lk.factor) if t
               else _times_factor(np.full((SOLID, SOLID, 4), 255, np.uint8), lk.factor)
               for lk, t in zip(looks, textured)]
+    for im, lk in zip(images, looks):
+        if lk.alpha_mode == "OPAQUE":
+            im[..., 3] = 255
     while True:
         atlas, places = pack_images(images, padding)
         if max(atlas.shape[:2]) <= max_size:
@@ -143,7 +174,8 @@ def combine_looks(looks: list[Look], vertex_look: np.ndarray, uv: np.ndarray | N
         new_uv[sel, 0] = (col + part[:, 0] * w) / width
         new_uv[sel, 1] = (row + part[:, 1] * h) / height
     opaque = all(im[..., 3].min() == 255 for im in images)
-    return Combined(new_uv, colors, atlas[..., :3].copy() if opaque else atlas, (1.0, 1.0, 1.0, 1.0), wrapped)
+    return Combined(new_uv, colors, atlas[..., :3].copy() if opaque else atlas, (1.0, 1.0, 1.0, 1.0), wrapped,
+                    cutoff, approximated)
 
 
-__all__ = ["Combined", "Look", "combine_looks", "pack_images"]
+__all__ = ["Combined", "Look", "combine_looks", "mask_cutoff", "pack_images"]

@@ -76,6 +76,9 @@ class SkinnedMesh:
     uv: (V, 2) float32 texture coordinates (glTF convention: origin top-left), or None.
     texture: (H, W, 3 or 4) uint8 base-colour image (sRGB), or None; needs ``uv``.
     base_color: (4,) float RGBA factor in [0, 1] multiplied into the colour.
+    alpha_cutoff: None for an opaque surface (glTF ``OPAQUE``: alpha ignored), or the
+        alpha in [0, 1] below which the surface is not drawn (glTF ``MASK``: hair cards,
+        eyelashes, lace); alpha is texture x base colour x vertex colour.
     """
 
     vertices: np.ndarray
@@ -88,6 +91,7 @@ class SkinnedMesh:
     uv: np.ndarray | None = None
     texture: np.ndarray | None = None
     base_color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
+    alpha_cutoff: float | None = None
 
     def __post_init__(self):
         E = MeshError
@@ -163,7 +167,14 @@ class SkinnedMesh:
         bc = as_array(E, "base_color", self.base_color, np.float64, (4,))
         if bc.min() < 0 or bc.max() > 1:
             raise E(f"base_color: components must lie in [0, 1], got {bc.tolist()}")
+        cutoff = self.alpha_cutoff
+        if cutoff is not None:
+            if isinstance(cutoff, bool) or not isinstance(cutoff, (int, float, np.floating)) \
+                    or not 0.0 <= float(cutoff) <= 1.0:
+                raise E(f"alpha_cutoff: expected None (opaque) or a number in [0, 1], got {cutoff!r}")
+            cutoff = float(cutoff)
         set_ = object.__setattr__
+        set_(self, "alpha_cutoff", cutoff)
         set_(self, "vertices", frozen(v))
         set_(self, "faces", frozen(f.astype(np.uint32)))
         set_(self, "joints", frozen(jt.astype(np.uint16)))

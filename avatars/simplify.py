@@ -116,7 +116,8 @@ def decimate(mesh: SkinnedMesh, ratio: float, aggressiveness: float = 7.0,
         origin.inverse_bind, normals=normals[out_v].astype(np.float32),
         colors=None if origin.colors is None else origin.colors[src_v],
         uv=None if origin.uv is None else origin.uv[src_v],
-        texture=origin.texture, base_color=origin.base_color)
+        texture=origin.texture, base_color=origin.base_color,
+        alpha_cutoff=origin.alpha_cutoff)
 
 
 # --------------------------------------------------------------------------- distances

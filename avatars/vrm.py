@@ -238,7 +238,8 @@ def vrm_tpose(avatar: Avatar) -> tuple[Avatar, TPoseReport]:
     new_skel = Skeleton.from_positions(skel.names, skel.parents, posed)
     new_mesh = SkinnedMesh(v.astype(np.float32), mesh.faces, mesh.joints, mesh.weights,
                            np.linalg.inv(new_skel.rest_global), normals=n.astype(np.float32),
-                           colors=mesh.colors, uv=mesh.uv, texture=mesh.texture, base_color=mesh.base_color)
+                           colors=mesh.colors, uv=mesh.uv, texture=mesh.texture, base_color=mesh.base_color,
+                           alpha_cutoff=mesh.alpha_cutoff)
     vol0 = area_and_volume(mesh.vertices, mesh.faces)[1]
     vol1 = area_and_volume(new_mesh.vertices, new_mesh.faces)[1]
     report = TPoseReport(turns, tuple(float(x) for x in shift), float(vol1 / vol0 - 1.0) if vol0 else 0.0,
@@ -322,7 +323,9 @@ def vrm0_extension(avatar: Avatar, meta: VrmMeta) -> dict:
             "meshAnnotations": [{"mesh": 0, "firstPersonFlag": "Auto"}]},
         "blendShapeMaster": {"blendShapeGroups": []},
         "secondaryAnimation": {"boneGroups": [], "colliderGroups": []},
-        "materialProperties": [{"name": "skin", "shader": "VRM_USE_GLTFSHADER", "renderQueue": 2000,
+        "materialProperties": [{"name": "skin", "shader": "VRM_USE_GLTFSHADER",
+                                # Unity's queues: geometry 2000, alpha-tested 2450.
+                                "renderQueue": 2000 if avatar.mesh.alpha_cutoff is None else 2450,
                                 "floatProperties": {}, "vectorProperties": {}, "textureProperties": {},
                                 "keywordMap": {}, "tagMap": {}}],
     }
@@ -342,7 +345,7 @@ def facing_minus_z(avatar: Avatar) -> Avatar:
     mesh = SkinnedMesh((m.vertices * flip).astype(np.float32), m.faces, m.joints, m.weights,
                        np.linalg.inv(new_skel.rest_global),
                        normals=(m.vertex_normals * flip).astype(np.float32), colors=m.colors, uv=m.uv,
-                       texture=m.texture, base_color=m.base_color)
+                       texture=m.texture, base_color=m.base_color, alpha_cutoff=m.alpha_cutoff)
     return Avatar(mesh, new_skel, dict(avatar.meta))
 
 

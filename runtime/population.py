@@ -118,7 +118,8 @@ def face_forward(avatar: Avatar, tolerance: float = np.radians(20.0)) -> Avatar:
     ib = (m.inverse_bind.astype(np.float64) @ np.linalg.inv(rot4)).astype(np.float32)
     mesh = SkinnedMesh((m.vertices.astype(np.float64) @ r.T).astype(np.float32), m.faces, m.joints, m.weights,
                        ib, normals=(m.vertex_normals.astype(np.float64) @ r.T).astype(np.float32),
-                       colors=m.colors, uv=m.uv, texture=m.texture, base_color=m.base_color)
+                       colors=m.colors, uv=m.uv, texture=m.texture, base_color=m.base_color,
+                       alpha_cutoff=m.alpha_cutoff)
     return Avatar(mesh, sk2, {**dict(avatar.meta), "runtime_turned_deg": float(np.degrees(-h))})
 
 

@@ -216,6 +216,8 @@ class GpuMesh:
         self.joint_count = j
         base = levels[0]
         self.base_color = tuple(float(c) for c in base.base_color)
+        # glTF MASK: fragments with less alpha are discarded; -1 draws everything (OPAQUE).
+        self.alpha_cutoff = -1.0 if base.alpha_cutoff is None else float(base.alpha_cutoff)
         self.center, self.radius = _lod.bounding_sphere(base)
         low = base.vertices[base.vertices[:, 1] < base.bounds[0, 1] + 0.12 *
                             (base.bounds[1, 1] - base.bounds[0, 1]) + 1e-6]
@@ -604,6 +606,7 @@ class Renderer:
             _set(prog, "u_joint_count", int(mesh.joint_count))
             _set(prog, "u_base_color", mesh.base_color)      # glTF baseColorFactor: linear
             _set(prog, "u_textured", bool(mesh.textured))
+            _set(prog, "u_alpha_cutoff", mesh.alpha_cutoff)
             if in_vertex_shader:
                 _set(prog, "u_centers", int(baked.centers_offset))
             if self.settings.shadows:

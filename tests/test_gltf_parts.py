@@ -309,8 +309,8 @@ def test_tiling_texture_coordinates_are_wrapped_and_said(tmp_path):
 
 
 def test_a_static_file_of_several_textured_meshes_keeps_every_texture(tmp_path):
-    # What `avatar rig` reads from an unrigged GLB: a red textured box, and a green one
-    # with a base-colour factor of 0.5, as one mesh with one texture.
+    # What `avatar rig` reads from an unrigged GLB: a red textured box, and a green
+    # cut-out one with a base-colour factor of 0.5, as one mesh with one texture.
     import trimesh
     from trimesh.visual import TextureVisuals
     from trimesh.visual.material import PBRMaterial
@@ -322,8 +322,10 @@ def test_a_static_file_of_several_textured_meshes_keeps_every_texture(tmp_path):
         box = trimesh.creation.box()
         box.apply_translation([2.0 * k, 0, 0])
         image = Image.fromarray(np.full((4, 4, 3), rgb, np.uint8))
-        box.visual = TextureVisuals(uv=np.full((len(box.vertices), 2), 0.5),
-                                    material=PBRMaterial(baseColorTexture=image, baseColorFactor=factor))
+        material = PBRMaterial(baseColorTexture=image, baseColorFactor=factor)
+        if k == 1:
+            material.alphaMode, material.alphaCutoff = "MASK", 0.25
+        box.visual = TextureVisuals(uv=np.full((len(box.vertices), 2), 0.5), material=material)
         boxes.append(box)
     trimesh.Scene(boxes).export(tmp_path / "static.glb")
     loaded = load_mesh(tmp_path / "static.glb")
@@ -331,9 +333,10 @@ def test_a_static_file_of_several_textured_meshes_keeps_every_texture(tmp_path):
     h, w = loaded.texture.shape[:2]
     texel = loaded.texture[(loaded.uv[:, 1] * h).astype(int), (loaded.uv[:, 0] * w).astype(int)]
     left = loaded.vertices[:, 0] < 1
-    assert np.array_equal(texel[left], np.tile([255, 0, 0], (left.sum(), 1)))
+    assert np.array_equal(texel[left, :3], np.tile([255, 0, 0], (left.sum(), 1)))
     green = round(float(linear_to_srgb(128 / 255)) * 255)          # 188: the factor is linear
-    assert np.array_equal(texel[~left], np.tile([0, green, 0], ((~left).sum(), 1)))
+    assert np.array_equal(texel[~left, :3], np.tile([0, green, 0], ((~left).sum(), 1)))
+    assert loaded.alpha_cutoff == 0.25 and (texel.shape[1] == 3 or (texel[:, 3] == 255).all())
 
 
 def _two_colour_file(path, *, transform=None, tex_coord=0, external=None):
@@ -392,3 +395,102 @@ def test_an_external_texture_is_read_from_beside_the_file(tmp_path):
         avatar, _ = gltf.read(path)
     assert avatar.mesh.texture is None
     assert any("external texture 'skin%20tex.png' cannot be read" in str(w.message) for w in said)
+
+
+# ----------------------------------------------------------------- cut-outs (alpha MASK)
+
+
+def _masked_file(path, mode="MASK", cutoff=0.3):
+    d = _Doc()
+    chain = _chain(d)
+    skin = _skin(d, chain, _world(REST_R))
+    pixels = np.full((2, 2, 4), 255, np.uint8)
+    pixels[1, :, 3] = 0                                    # the lower row: see-through
+    mat = d.material((1.0, 1.0, 1.0, 1.0), d.image(pixels))
+    d.doc.materials[mat].alphaMode = mode
+    d.doc.materials[mat].alphaCutoff = cutoff if mode == "MASK" else None
+    v, f, j, w = _strip()
+    d.doc.meshes.append(gl.Mesh(primitives=[d.primitive(v, j, w, f, mat, np.tile([0.25, 0.25], (len(v), 1)))]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    return d.save(path)
+
+
+def test_cut_outs_keep_their_cutoff_through_a_round_trip(tmp_path, gltf_validator):
+    avatar, _ = gltf.read(_masked_file(tmp_path / "mask.glb"))
+    assert avatar.mesh.alpha_cutoff == 0.3
+    out = gltf.write(tmp_path / "again.glb", avatar)
+    gltf_validator(out)
+    doc = gl.GLTF2().load_binary(str(out))
+    assert doc.materials[0].alphaMode == "MASK" and doc.materials[0].alphaCutoff == 0.3
+    assert gltf.read(out)[0].mesh.alpha_cutoff == 0.3
+    # Opaque materials stay opaque, whatever alpha their texture holds.
+    assert gltf.read(_masked_file(tmp_path / "opaque.glb", mode="OPAQUE"))[0].mesh.alpha_cutoff is None
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", gltf.GltfWarning)
+        blended, _ = gltf.read(_masked_file(tmp_path / "blend.glb", mode="BLEND"))
+    assert blended.mesh.alpha_cutoff == 0.5
+    assert blended.meta["import"]["alpha_cutoff_approximated"] == 0.5
+    assert any("drawn as one cut-out at alpha 0.5" in str(w.message) for w in said)
+
+
+def test_combined_opaque_parts_lose_the_alpha_glTF_ignored(tmp_path):
+    # An opaque body whose texture has a see-through row (ignored: OPAQUE) and a cut-out
+    # part: one mask for the mesh, so the body's texels must become opaque.
+    d = _Doc()
+    chain = _chain(d)
+    skin = _skin(d, chain, _world(REST_R))
+    pixels = np.full((2, 2, 4), 255, np.uint8)
+    pixels[1, :, 3] = 0
+    body = d.material((1.0, 1.0, 1.0, 1.0), d.image(pixels))
+    lashes = d.material((1.0, 1.0, 1.0, 1.0), d.image(pixels))
+    d.doc.materials[lashes].alphaMode, d.doc.materials[lashes].alphaCutoff = "MASK", 0.4
+    v, f, j, w = _strip()
+    low = np.tile([0.25, 0.75], (len(v), 1))               # the see-through row
+    d.doc.meshes.append(gl.Mesh(primitives=[d.primitive(v, j, w, f, body, low),
+                                            d.primitive(v + [0, 0, 0.1], j, w, f, lashes, low)]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    avatar, _ = gltf.read(d.save(tmp_path / "parts.glb"))
+    m = avatar.mesh
+    assert m.alpha_cutoff == 0.4 and m.texture.shape[2] == 4
+    h, w_ = m.texture.shape[:2]
+    alpha = m.texture[(m.uv[:, 1] * h).astype(int), (m.uv[:, 0] * w_).astype(int), 3]
+    n = len(v)
+    assert (alpha[:n] == 255).all() and (alpha[n:] == 0).all()
+
+
+def test_the_renderer_leaves_holes_where_a_cut_out_is_see_through():
+    from dataclasses import replace
+
+    from gl_fixture import PLAIN, front_camera, render_frame, silhouette
+
+    from avatars import Avatar
+    from avatars.synthetic import tube_avatar
+    from runtime import GLContext, Renderer, instance_matrices, pose_bones
+
+    tube = tube_avatar(height=1.8)
+    y = tube.mesh.vertices[:, 1]
+    uv = np.c_[np.full(len(y), 0.5), 1.0 - y / y.max()].astype(np.float32)   # v = 0 at the top
+    pixels = np.full((8, 2, 4), 255, np.uint8)
+    pixels[4:, :, 3] = 0                                   # the lower half: see-through
+    drawn = {}
+    for cutoff in (None, 0.5):
+        mesh = replace(tube.mesh, uv=uv, texture=pixels, colors=None, alpha_cutoff=cutoff)
+        avatar = Avatar(mesh, tube.skeleton)
+        with GLContext(160, 240) as g, Renderer(g, PLAIN) as r:
+            gpu = r.add_mesh(avatar.mesh)
+            bones = pose_bones(avatar.skeleton, avatar.mesh.inverse_bind,
+                               np.array(avatar.skeleton.rest_rotation)[None])
+            _, depth = render_frame(r, front_camera(center=(0.0, 0.9, 0.0), distance=3.0, size=(160, 240)),
+                                    [dict(mesh=gpu, model=instance_matrices([[0.0, 0.0, 0.0]]), bones=bones)])
+            assert g.ctx.error == "GL_NO_ERROR"
+        drawn[cutoff] = silhouette(depth)
+    rows = np.flatnonzero(drawn[None].any(axis=1))
+    top, bottom = rows.min(), rows.max()
+    middle = (top + bottom) // 2
+    # Opaque: the whole tube. Cut out: its upper half only (a few rows of filtering at
+    # the border between the halves).
+    assert drawn[None][middle + 10:bottom].any(axis=1).all()
+    assert not drawn[0.5][middle + 10:bottom].any()
+    assert drawn[0.5][top:middle - 10].any(axis=1).all()

@@ -49,6 +49,9 @@ def test_valid_mesh_derived_data_and_immutability():
     ({"colors": np.full((3, 4), 300)}, r"colors: values must lie in 0..255"),
     ({"texture": np.zeros((4, 4, 3), np.uint8)}, r"texture: a texture needs texture coordinates"),
     ({"base_color": (1, 1, 2, 1)}, r"base_color: components must lie in \[0, 1\]"),
+    ({"alpha_cutoff": 1.5}, r"alpha_cutoff: expected None \(opaque\) or a number in \[0, 1\], got 1.5"),
+    ({"alpha_cutoff": True}, r"alpha_cutoff: expected None"),
+    ({"alpha_cutoff": "0.5"}, r"alpha_cutoff: expected None"),
 ])
 def test_bad_meshes_are_refused_with_numbers(change, match):
     with pytest.raises(MeshError, match=match):

@@ -122,6 +122,7 @@ class _Input:
     texture: np.ndarray | None = None
     base_color: tuple = (1.0, 1.0, 1.0, 1.0)
     source: str = "arrays"
+    alpha_cutoff: float | None = None
 
 
 def load_mesh(path) -> _Input:
@@ -178,14 +179,17 @@ def _part(mesh) -> dict:
         texture = None
         if image is not None:
             texture = np.asarray(image.convert("RGBA" if "A" in image.getbands() else "RGB"), np.uint8)
-        out["look"], out["key"] = Look(texture, factor), id(material)
+        mode = getattr(material, "alphaMode", None) or "OPAQUE"
+        cutoff = getattr(material, "alphaCutoff", None)
+        out["look"] = Look(texture, factor, mode, 0.5 if cutoff is None else float(cutoff))
+        out["key"] = id(material)
     return out
 
 
 def _from_parts(parts: list[dict], source: str) -> _Input:
     """One input mesh from a file's geometries, their materials made one
     (:func:`avatars.materials.combine_looks`)."""
-    from avatars.materials import combine_looks
+    from avatars.materials import combine_looks, mask_cutoff
 
     sizes = [len(p["vertices"]) for p in parts]
     offsets = np.cumsum([0] + sizes)[:-1]
@@ -203,7 +207,8 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
     if len(looks) == 1:
         look = looks[0]
         texture = look.texture if uv is not None else None
-        return _Input(v, f, None, colors, uv, texture, look.factor, source=source)
+        return _Input(v, f, None, colors, uv, texture, look.factor, source=source,
+                      alpha_cutoff=mask_cutoff(looks)[0])
     vertex_look = np.repeat([index[p["key"]] for p in parts], sizes)
     combined = combine_looks(looks, vertex_look, uv, colors)
     if combined.wrapped:
@@ -212,7 +217,8 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
         warnings.warn(f"{source}: {combined.wrapped} texture coordinates outside [0, 1] (a tiling "
                       f"texture) were wrapped into one atlas tile", UserWarning, stacklevel=3)
     new_uv = None if combined.uv is None else combined.uv.astype(np.float64)
-    return _Input(v, f, None, combined.colors, new_uv, combined.texture, combined.base_color, source=source)
+    return _Input(v, f, None, combined.colors, new_uv, combined.texture, combined.base_color, source=source,
+                  alpha_cutoff=combined.alpha_cutoff)
 
 
 def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
@@ -229,12 +235,12 @@ def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
     remap[used] = np.arange(len(used))
     pick = (lambda a: None if a is None else np.asarray(a)[used])   # noqa: E731
     return (_Input(src.vertices[used], remap[faces], pick(src.normals), pick(src.colors), pick(src.uv),
-                   src.texture, src.base_color, src.source), int(drop.sum()))
+                   src.texture, src.base_color, src.source, src.alpha_cutoff), int(drop.sum()))
 
 
 def _from_skinned(mesh: SkinnedMesh, source: str) -> _Input:
     return _Input(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int64), mesh.normals,
-                  mesh.colors, mesh.uv, mesh.texture, mesh.base_color, source)
+                  mesh.colors, mesh.uv, mesh.texture, mesh.base_color, source, mesh.alpha_cutoff)
 
 
 def _as_input(mesh, faces) -> _Input:
@@ -351,7 +357,8 @@ def _assemble(src: _Input, v, f, R, fit: SkeletonFit, jt, wt, settings, meta) ->
     inverse_bind = np.linalg.inv(skeleton.rest_global)
     normals = None if src.normals is None else np.asarray(src.normals, np.float64) @ R.T
     mesh = SkinnedMesh(v.astype(np.float32), f, jt, wt, inverse_bind, normals=normals,
-                       colors=src.colors, uv=src.uv, texture=src.texture, base_color=src.base_color)
+                       colors=src.colors, uv=src.uv, texture=src.texture, base_color=src.base_color,
+                       alpha_cutoff=src.alpha_cutoff)
     return Avatar(mesh, skeleton, dict(meta or {}))
 
 
