@@ -160,7 +160,7 @@ def _build(avatar: Avatar, clips, extensions: dict | None = None, images=()) -> 
         doc.samplers.append(gl.Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
         doc.textures.append(gl.Texture(sampler=0, source=0))
         pbr.baseColorTexture = gl.TextureInfo(index=0)
-    material = gl.Material(name="skin", pbrMetallicRoughness=pbr, doubleSided=False)
+    material = gl.Material(name="skin", pbrMetallicRoughness=pbr, doubleSided=bool(mesh.double_sided))
     if mesh.alpha_cutoff is not None:
         material.alphaMode, material.alphaCutoff = "MASK", mesh.alpha_cutoff
     doc.materials.append(material)
@@ -724,7 +724,8 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
         warnings.warn(f"{d.name}: blended transparency, or cut-outs with different cutoffs, drawn as "
                       f"one cut-out at alpha {cutoff:g}", GltfWarning, stacklevel=3)
     mesh = SkinnedMesh(verts.astype(np.float32), faces, jts, wts, ibm, normals=normals,
-                       colors=colors, uv=uv, texture=texture, base_color=base_color, alpha_cutoff=cutoff)
+                       colors=colors, uv=uv, texture=texture, base_color=base_color, alpha_cutoff=cutoff,
+                       double_sided=any(lk.double_sided for lk in looks))
     if ours:
         meta = doc.extras[EXTRAS_KEY].get("meta", {}) or {}
     else:
@@ -887,12 +888,13 @@ def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarra
     if mode not in ("OPAQUE", "MASK", "BLEND"):
         raise d.fail(f"material {mat_index}: alphaMode {mode!r} is not OPAQUE, MASK or BLEND")
     cutoff = float(0.5 if mat.alphaCutoff is None else mat.alphaCutoff)
+    sides = bool(mat.doubleSided)
     pbr = mat.pbrMetallicRoughness
     if pbr is None:
-        return Look(None, alpha_mode=mode, alpha_cutoff=cutoff), 0, None
+        return Look(None, alpha_mode=mode, alpha_cutoff=cutoff, double_sided=sides), 0, None
     factor = tuple(float(x) for x in (pbr.baseColorFactor or (1.0, 1.0, 1.0, 1.0)))
     if pbr.baseColorTexture is None:
-        return Look(None, factor, mode, cutoff), 0, None
+        return Look(None, factor, mode, cutoff, sides), 0, None
     tex_coord, transform = _uv_transform(pbr.baseColorTexture)
     try:
         source = d.doc.textures[pbr.baseColorTexture.index].source
@@ -913,7 +915,7 @@ def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarra
             warnings.warn(f"{d.name}: external texture {image.uri!r} cannot be read "
                           f"({getattr(exc, 'strerror', None) or exc}); the base colour is left out",
                           GltfWarning, stacklevel=4)
-            return Look(None, factor, mode, cutoff), 0, None
+            return Look(None, factor, mode, cutoff, sides), 0, None
     from PIL import Image, UnidentifiedImageError
 
     try:
@@ -921,7 +923,7 @@ def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarra
         img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
     except (UnidentifiedImageError, OSError) as exc:
         raise d.fail(f"base-colour image {source} cannot be decoded ({exc})") from None
-    return Look(np.asarray(img, np.uint8), factor, mode, cutoff), tex_coord, transform
+    return Look(np.asarray(img, np.uint8), factor, mode, cutoff, sides), tex_coord, transform
 
 
 # --------------------------------------------------------------------------- animation

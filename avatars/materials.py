@@ -37,13 +37,16 @@ from .srgb import linear_to_srgb, srgb_to_linear
 @dataclass(frozen=True, eq=False)
 class Look:
     """One part's material: ``texture`` (H, W, 3 or 4) uint8 sRGB or None, the
-    base-colour ``factor`` (4,) linear RGBA, and glTF's ``alpha_mode`` ("OPAQUE": alpha
-    ignored, "MASK": cut out below ``alpha_cutoff``, "BLEND": blended)."""
+    base-colour ``factor`` (4,) linear RGBA, glTF's ``alpha_mode`` ("OPAQUE": alpha
+    ignored, "MASK": cut out below ``alpha_cutoff``, "BLEND": blended), and whether the
+    back of its triangles is drawn (``double_sided``: the mesh of several looks is
+    double-sided if any of them is, as drawing a back face loses nothing)."""
 
     texture: np.ndarray | None
     factor: tuple = (1.0, 1.0, 1.0, 1.0)
     alpha_mode: str = "OPAQUE"
     alpha_cutoff: float = 0.5
+    double_sided: bool = False
 
 
 def mask_cutoff(looks: list[Look]) -> tuple[float | None, bool]:

@@ -79,6 +79,8 @@ class SkinnedMesh:
     alpha_cutoff: None for an opaque surface (glTF ``OPAQUE``: alpha ignored), or the
         alpha in [0, 1] below which the surface is not drawn (glTF ``MASK``: hair cards,
         eyelashes, lace); alpha is texture x base colour x vertex colour.
+    double_sided: draw the back of each triangle too (glTF ``doubleSided``: hair cards,
+        a skirt's single layer); False lets renderers cull back faces.
     """
 
     vertices: np.ndarray
@@ -92,6 +94,7 @@ class SkinnedMesh:
     texture: np.ndarray | None = None
     base_color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     alpha_cutoff: float | None = None
+    double_sided: bool = False
 
     def __post_init__(self):
         E = MeshError
@@ -173,8 +176,11 @@ class SkinnedMesh:
                     or not 0.0 <= float(cutoff) <= 1.0:
                 raise E(f"alpha_cutoff: expected None (opaque) or a number in [0, 1], got {cutoff!r}")
             cutoff = float(cutoff)
+        if not isinstance(self.double_sided, (bool, np.bool_)):
+            raise E(f"double_sided: expected True or False, got {self.double_sided!r}")
         set_ = object.__setattr__
         set_(self, "alpha_cutoff", cutoff)
+        set_(self, "double_sided", bool(self.double_sided))
         set_(self, "vertices", frozen(v))
         set_(self, "faces", frozen(f.astype(np.uint32)))
         set_(self, "joints", frozen(jt.astype(np.uint16)))

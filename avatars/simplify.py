@@ -13,7 +13,7 @@ light meshes (:func:`simplify_avatar`) both use it.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -111,13 +111,11 @@ def decimate(mesh: SkinnedMesh, ratio: float, aggressiveness: float = 7.0,
     out_v = corner_v[first_c]
     src_v = src[first_c]
     joints, weights = limit_influences(origin.joints[src_v], origin.weights[src_v], influences)
-    return SkinnedMesh(
-        pts[out_v].astype(np.float32), inv_c.reshape(-1, 3).astype(np.uint32), joints, weights,
-        origin.inverse_bind, normals=normals[out_v].astype(np.float32),
+    return replace(  # the material (texture, factor, cut-out, sides) carried over as it is
+        origin, vertices=pts[out_v].astype(np.float32), faces=inv_c.reshape(-1, 3).astype(np.uint32),
+        joints=joints, weights=weights, normals=normals[out_v].astype(np.float32),
         colors=None if origin.colors is None else origin.colors[src_v],
-        uv=None if origin.uv is None else origin.uv[src_v],
-        texture=origin.texture, base_color=origin.base_color,
-        alpha_cutoff=origin.alpha_cutoff)
+        uv=None if origin.uv is None else origin.uv[src_v])
 
 
 # --------------------------------------------------------------------------- distances

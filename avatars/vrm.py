@@ -49,7 +49,7 @@ three-vrm JavaScript); the document is built with pygltflib like every other GLB
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -61,7 +61,6 @@ from motions.quat import multiply, rotate, to_matrix
 
 from .avatar import Avatar
 from .measurements import area_and_volume
-from .mesh import SkinnedMesh
 from .simplify import SimplifyReport
 from .texture import BakeReport, BakeSettings
 
@@ -236,10 +235,8 @@ def vrm_tpose(avatar: Avatar) -> tuple[Avatar, TPoseReport]:
     v += shift
     posed += shift
     new_skel = Skeleton.from_positions(skel.names, skel.parents, posed)
-    new_mesh = SkinnedMesh(v.astype(np.float32), mesh.faces, mesh.joints, mesh.weights,
-                           np.linalg.inv(new_skel.rest_global), normals=n.astype(np.float32),
-                           colors=mesh.colors, uv=mesh.uv, texture=mesh.texture, base_color=mesh.base_color,
-                           alpha_cutoff=mesh.alpha_cutoff)
+    new_mesh = replace(mesh, vertices=v.astype(np.float32), inverse_bind=np.linalg.inv(new_skel.rest_global),
+                       normals=n.astype(np.float32))
     vol0 = area_and_volume(mesh.vertices, mesh.faces)[1]
     vol1 = area_and_volume(new_mesh.vertices, new_mesh.faces)[1]
     report = TPoseReport(turns, tuple(float(x) for x in shift), float(vol1 / vol0 - 1.0) if vol0 else 0.0,
@@ -342,10 +339,9 @@ def facing_minus_z(avatar: Avatar) -> Avatar:
     skel = avatar.skeleton
     new_skel = Skeleton.from_positions(skel.names, skel.parents, skel.rest_positions * flip)
     m = avatar.mesh
-    mesh = SkinnedMesh((m.vertices * flip).astype(np.float32), m.faces, m.joints, m.weights,
-                       np.linalg.inv(new_skel.rest_global),
-                       normals=(m.vertex_normals * flip).astype(np.float32), colors=m.colors, uv=m.uv,
-                       texture=m.texture, base_color=m.base_color, alpha_cutoff=m.alpha_cutoff)
+    mesh = replace(m, vertices=(m.vertices * flip).astype(np.float32),
+                   inverse_bind=np.linalg.inv(new_skel.rest_global),
+                   normals=(m.vertex_normals * flip).astype(np.float32))
     return Avatar(mesh, new_skel, dict(avatar.meta))
 
 

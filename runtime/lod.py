@@ -20,7 +20,7 @@ from __future__ import annotations
 import hashlib
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -203,11 +203,10 @@ def _save(path: Path, mesh: SkinnedMesh, error: float) -> None:
 def _load(path: Path, like: SkinnedMesh) -> tuple[SkinnedMesh, float]:
     try:
         with np.load(path) as z:
-            mesh = SkinnedMesh(z["vertices"], z["faces"], z["joints"], z["weights"], like.inverse_bind,
-                               normals=z["normals"], colors=z["colors"] if "colors" in z else None,
-                               uv=z["uv"] if "uv" in z else None,
-                               texture=like.texture if "uv" in z else None, base_color=like.base_color,
-                               alpha_cutoff=like.alpha_cutoff)
+            mesh = replace(like, vertices=z["vertices"], faces=z["faces"], joints=z["joints"],
+                           weights=z["weights"], normals=z["normals"],
+                           colors=z["colors"] if "colors" in z else None, uv=z["uv"] if "uv" in z else None,
+                           texture=like.texture if "uv" in z else None)
             return mesh, float(z["error"])
     except (OSError, KeyError, ValueError) as exc:
         raise LodError(f"LOD cache file {path} is unreadable or corrupt ({exc}); delete it") from None
@@ -266,9 +265,7 @@ def build_lods(mesh: SkinnedMesh, settings: LodSettings = LodSettings(), cache=N
 
 def _with_influences(m: SkinnedMesh, k: int) -> SkinnedMesh:
     joints, weights = limit_influences(m.joints, m.weights, k)
-    return SkinnedMesh(m.vertices, m.faces, joints, weights, m.inverse_bind, normals=m.normals,
-                       colors=m.colors, uv=m.uv, texture=m.texture, base_color=m.base_color,
-                       alpha_cutoff=m.alpha_cutoff)
+    return replace(m, joints=joints, weights=weights)
 
 
 # -- decimation -----------------------------------------------------------------------

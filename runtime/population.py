@@ -27,7 +27,7 @@ from __future__ import annotations
 import hashlib
 import json
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -116,10 +116,8 @@ def face_forward(avatar: Avatar, tolerance: float = np.radians(20.0)) -> Avatar:
     rot4 = np.eye(4)
     rot4[:3, :3] = r
     ib = (m.inverse_bind.astype(np.float64) @ np.linalg.inv(rot4)).astype(np.float32)
-    mesh = SkinnedMesh((m.vertices.astype(np.float64) @ r.T).astype(np.float32), m.faces, m.joints, m.weights,
-                       ib, normals=(m.vertex_normals.astype(np.float64) @ r.T).astype(np.float32),
-                       colors=m.colors, uv=m.uv, texture=m.texture, base_color=m.base_color,
-                       alpha_cutoff=m.alpha_cutoff)
+    mesh = replace(m, vertices=(m.vertices.astype(np.float64) @ r.T).astype(np.float32), inverse_bind=ib,
+                   normals=(m.vertex_normals.astype(np.float64) @ r.T).astype(np.float32))
     return Avatar(mesh, sk2, {**dict(avatar.meta), "runtime_turned_deg": float(np.degrees(-h))})
 
 

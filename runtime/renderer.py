@@ -218,6 +218,7 @@ class GpuMesh:
         self.base_color = tuple(float(c) for c in base.base_color)
         # glTF MASK: fragments with less alpha are discarded; -1 draws everything (OPAQUE).
         self.alpha_cutoff = -1.0 if base.alpha_cutoff is None else float(base.alpha_cutoff)
+        self.double_sided = bool(base.double_sided)
         self.center, self.radius = _lod.bounding_sphere(base)
         low = base.vertices[base.vertices[:, 1] < base.bounds[0, 1] + 0.12 *
                             (base.bounds[1, 1] - base.bounds[0, 1]) + 1e-6]
@@ -611,7 +612,12 @@ class Renderer:
                 _set(prog, "u_centers", int(baked.centers_offset))
             if self.settings.shadows:
                 self._draw_shadows(batch, k)
+            both_sides = mesh.double_sided and self.settings.cull_back_faces
+            if both_sides:                          # glTF doubleSided: no culling for this mesh
+                self.ctx.disable(moderngl.CULL_FACE)
             batch.skin_vao.render(moderngl.TRIANGLES, instances=k)
+            if both_sides:
+                self.ctx.enable(moderngl.CULL_FACE)
             lv = mesh.levels[level]
             st = self.stats
             st.draw_calls += 1

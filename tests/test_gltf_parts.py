@@ -494,3 +494,45 @@ def test_the_renderer_leaves_holes_where_a_cut_out_is_see_through():
     assert drawn[None][middle + 10:bottom].any(axis=1).all()
     assert not drawn[0.5][middle + 10:bottom].any()
     assert drawn[0.5][top:middle - 10].any(axis=1).all()
+
+
+def test_double_sided_parts_are_drawn_from_behind(tmp_path, gltf_validator):
+    from gl_fixture import PLAIN, front_camera, render_frame, silhouette
+
+    from avatars import Avatar, SkinnedMesh
+    from motions import Skeleton
+    from runtime import GLContext, Renderer, instance_matrices, pose_bones
+
+    # The file's flag is read and written back.
+    d = _Doc()
+    chain = _chain(d)
+    skin = _skin(d, chain, _world(REST_R))
+    mat = d.material((1.0, 1.0, 1.0, 1.0))
+    d.doc.materials[mat].doubleSided = True
+    v, f, j, w = _strip()
+    d.doc.meshes.append(gl.Mesh(primitives=[d.primitive(v, j, w, f, mat)]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    avatar, _ = gltf.read(d.save(tmp_path / "card.glb"))
+    assert avatar.mesh.double_sided
+    out = gltf.write(tmp_path / "again.glb", avatar)
+    gltf_validator(out)
+    assert gl.GLTF2().load_binary(str(out)).materials[0].doubleSided is True
+    # A card facing +Z, seen from -Z by a renderer that culls back faces.
+    skeleton = Skeleton(["root"], [-1], np.zeros((1, 3)), np.array([[0.0, 0.0, 0.0, 1.0]]))
+    quad = np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [0.5, 1.5, 0], [-0.5, 1.5, 0]], np.float32)
+    seen = {}
+    for sides in (False, True):
+        mesh = SkinnedMesh(quad, [[0, 1, 2], [0, 2, 3]], np.zeros((4, 4)), np.tile([1.0, 0, 0, 0], (4, 1)),
+                           np.eye(4)[None], double_sided=sides)
+        card = Avatar(mesh, skeleton)
+        with GLContext(120, 120) as g, Renderer(g, PLAIN) as r:
+            assert r.settings.cull_back_faces
+            gpu = r.add_mesh(card.mesh)
+            bones = pose_bones(skeleton, mesh.inverse_bind, np.array(skeleton.rest_rotation)[None])
+            cam = front_camera(center=(0.0, 1.0, 0.0), distance=-3.0, size=(120, 120))
+            _, depth = render_frame(r, cam, [dict(mesh=gpu, model=instance_matrices([[0.0, 0.0, 0.0]]),
+                                                  bones=bones)])
+            assert g.ctx.error == "GL_NO_ERROR"
+        seen[sides] = silhouette(depth).mean()
+    assert seen[False] == 0 and seen[True] > 0.1

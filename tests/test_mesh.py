@@ -52,6 +52,7 @@ def test_valid_mesh_derived_data_and_immutability():
     ({"alpha_cutoff": 1.5}, r"alpha_cutoff: expected None \(opaque\) or a number in \[0, 1\], got 1.5"),
     ({"alpha_cutoff": True}, r"alpha_cutoff: expected None"),
     ({"alpha_cutoff": "0.5"}, r"alpha_cutoff: expected None"),
+    ({"double_sided": "yes"}, r"double_sided: expected True or False, got 'yes'"),
 ])
 def test_bad_meshes_are_refused_with_numbers(change, match):
     with pytest.raises(MeshError, match=match):

@@ -123,6 +123,7 @@ class _Input:
     base_color: tuple = (1.0, 1.0, 1.0, 1.0)
     source: str = "arrays"
     alpha_cutoff: float | None = None
+    double_sided: bool = False
 
 
 def load_mesh(path) -> _Input:
@@ -181,7 +182,8 @@ def _part(mesh) -> dict:
             texture = np.asarray(image.convert("RGBA" if "A" in image.getbands() else "RGB"), np.uint8)
         mode = getattr(material, "alphaMode", None) or "OPAQUE"
         cutoff = getattr(material, "alphaCutoff", None)
-        out["look"] = Look(texture, factor, mode, 0.5 if cutoff is None else float(cutoff))
+        out["look"] = Look(texture, factor, mode, 0.5 if cutoff is None else float(cutoff),
+                           bool(getattr(material, "doubleSided", False)))
         out["key"] = id(material)
     return out
 
@@ -204,11 +206,12 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
         if p["key"] not in index:
             index[p["key"]] = len(looks)
             looks.append(p["look"])
+    sides = any(lk.double_sided for lk in looks)
     if len(looks) == 1:
         look = looks[0]
         texture = look.texture if uv is not None else None
         return _Input(v, f, None, colors, uv, texture, look.factor, source=source,
-                      alpha_cutoff=mask_cutoff(looks)[0])
+                      alpha_cutoff=mask_cutoff(looks)[0], double_sided=sides)
     vertex_look = np.repeat([index[p["key"]] for p in parts], sizes)
     combined = combine_looks(looks, vertex_look, uv, colors)
     if combined.wrapped:
@@ -218,7 +221,7 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
                       f"texture) were wrapped into one atlas tile", UserWarning, stacklevel=3)
     new_uv = None if combined.uv is None else combined.uv.astype(np.float64)
     return _Input(v, f, None, combined.colors, new_uv, combined.texture, combined.base_color, source=source,
-                  alpha_cutoff=combined.alpha_cutoff)
+                  alpha_cutoff=combined.alpha_cutoff, double_sided=sides)
 
 
 def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
@@ -235,12 +238,14 @@ def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
     remap[used] = np.arange(len(used))
     pick = (lambda a: None if a is None else np.asarray(a)[used])   # noqa: E731
     return (_Input(src.vertices[used], remap[faces], pick(src.normals), pick(src.colors), pick(src.uv),
-                   src.texture, src.base_color, src.source, src.alpha_cutoff), int(drop.sum()))
+                   src.texture, src.base_color, src.source, src.alpha_cutoff, src.double_sided),
+            int(drop.sum()))
 
 
 def _from_skinned(mesh: SkinnedMesh, source: str) -> _Input:
     return _Input(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int64), mesh.normals,
-                  mesh.colors, mesh.uv, mesh.texture, mesh.base_color, source, mesh.alpha_cutoff)
+                  mesh.colors, mesh.uv, mesh.texture, mesh.base_color, source, mesh.alpha_cutoff,
+                  mesh.double_sided)
 
 
 def _as_input(mesh, faces) -> _Input:
@@ -358,7 +363,7 @@ def _assemble(src: _Input, v, f, R, fit: SkeletonFit, jt, wt, settings, meta) ->
     normals = None if src.normals is None else np.asarray(src.normals, np.float64) @ R.T
     mesh = SkinnedMesh(v.astype(np.float32), f, jt, wt, inverse_bind, normals=normals,
                        colors=src.colors, uv=src.uv, texture=src.texture, base_color=src.base_color,
-                       alpha_cutoff=src.alpha_cutoff)
+                       alpha_cutoff=src.alpha_cutoff, double_sided=src.double_sided)
     return Avatar(mesh, skeleton, dict(meta or {}))
 
 
