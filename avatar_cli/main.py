@@ -25,6 +25,21 @@ def _library(args, create: bool = False):
 # ------------------------------------------------------------------ commands
 
 
+def _import_summary(done: dict) -> str:
+    """How a third-party file's parts were put together, in words ("" if nothing was)."""
+    def count(n, one, many):
+        return f"{n} {one if n == 1 else many}"
+
+    parts = []
+    if done.get("meshes_merged"):
+        parts.append(f"merged {count(done['meshes_merged'], 'skinned mesh', 'skinned meshes')}")
+    if done.get("meshes_attached"):
+        parts.append(f"attached {count(done['meshes_attached'], 'mesh', 'meshes')} to joints")
+    if done.get("materials_combined"):
+        parts.append(f"combined {count(done['materials_combined'], 'material', 'materials')} in one texture")
+    return ", ".join(parts)
+
+
 def cmd_inspect(args) -> int:
     from avatars.inspect import describe
 
@@ -37,8 +52,14 @@ def cmd_inspect(args) -> int:
               f"{len(info['joints'])} joints, up to {info['max_influences']} influences per vertex")
         print("joints: " + ", ".join(info["joints"]))
         tex = info["texture"]
+        cutoff = info["alpha_cutoff"]
         print("colour: " + (f"a {tex[0]}x{tex[1]} texture" if tex else "vertex colours" if info["colors"]
-                            else "a flat base colour"))
+                            else "a flat base colour")
+              + (f"; cut out below alpha {cutoff:g}" if cutoff is not None else "")
+              + ("; double-sided" if info["double_sided"] else ""))
+        put_together = _import_summary(info["import"])
+        if put_together:
+            print(f"import: {put_together}")
         vrm = info.get("vrm")
         if vrm:
             thumb = vrm["thumbnail"]

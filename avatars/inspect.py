@@ -10,9 +10,11 @@ from . import gltf
 
 def describe(path) -> dict:
     """``{"vertices", "faces", "joints", "animations": [{"name", "duration"}],
-    "max_influences", "colors", "texture"}`` of a glTF/GLB file (durations in seconds;
-    ``colors``: whether it has vertex colours, ``texture``: the base-colour texture's
-    [width, height] or None), and ``"vrm"`` for a VRM file: ``version`` ("1.0" or
+    "max_influences", "colors", "texture", "alpha_cutoff", "double_sided", "import"}`` of
+    a glTF/GLB file (durations in seconds; ``colors``: whether it has vertex colours,
+    ``texture``: the base-colour texture's [width, height] or None; ``alpha_cutoff``:
+    None or the cut-out's; ``import``: what reading a third-party file changed, as in
+    ``avatar.meta["import"]``), and ``"vrm"`` for a VRM file: ``version`` ("1.0" or
     "0.0"), ``name``, ``authors``, ``human_bones`` (count) and ``thumbnail`` ([width,
     height] or None).
 
@@ -31,6 +33,9 @@ def describe(path) -> dict:
         "colors": avatar.mesh.colors is not None,
         "texture": None if avatar.mesh.texture is None else [avatar.mesh.texture.shape[1],
                                                              avatar.mesh.texture.shape[0]],
+        "alpha_cutoff": avatar.mesh.alpha_cutoff,
+        "double_sided": avatar.mesh.double_sided,
+        "import": dict(avatar.meta.get("import", {})) if isinstance(avatar.meta.get("import"), dict) else {},
     }
     vrm = _vrm(Path(path))
     if vrm is not None:

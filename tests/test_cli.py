@@ -33,14 +33,17 @@ def test_inspect_json_is_exactly_the_documented_object(glb, capsys):
     info = json.loads(capsys.readouterr().out)
     assert info == {"vertices": 386, "faces": 768, "joints": ["joint0", "joint1", "joint2"],
                     "animations": [{"name": "bend", "duration": 1.0}], "max_influences": 2,
-                    "colors": True, "texture": [4, 64]}
+                    "colors": True, "texture": [4, 64], "alpha_cutoff": None, "double_sided": False,
+                    "import": {}}
 
 
 def test_inspect_khronos_sample(shared_data, capsys):
     assert main(["inspect", str(shared_data / "gltf" / "CesiumMan.glb"), "--json"]) == 0
     captured = capsys.readouterr()
     info = json.loads(captured.out)
-    assert set(info) == {"vertices", "faces", "joints", "animations", "max_influences", "colors", "texture"}
+    assert set(info) == {"vertices", "faces", "joints", "animations", "max_influences", "colors", "texture",
+                         "alpha_cutoff", "double_sided", "import"}
+    assert info["import"]["renormalized_weights"] == 210 and info["import"]["rebound"] is True
     assert info["texture"] == [1024, 1024] and info["colors"] is False
     assert info["vertices"] == 3273 and len(info["joints"]) == 19
     assert info["max_influences"] == 4
