@@ -800,6 +800,7 @@ def _read_primitives(d: _Doc, gmesh: gl.Mesh, skinned: bool = True) -> list[dict
             raise d.fail(f"mesh primitive {p_i} lacks POSITION, JOINTS_0 or WEIGHTS_0")
         v = d.accessor(a.POSITION).astype(np.float64)
         n = d.accessor(a.NORMAL).astype(np.float64) if a.NORMAL is not None else None
+        v, n = _apply_morph_weights(d, gmesh, prim, v, n)
         if skinned:
             sets_j = [d.accessor(a.JOINTS_0)]
             sets_w = [d.accessor(a.WEIGHTS_0)]
@@ -834,6 +835,29 @@ def _read_primitives(d: _Doc, gmesh: gl.Mesh, skinned: bool = True) -> list[dict
     if not parts:
         raise d.fail("the skinned mesh has no primitives")
     return parts
+
+
+def _apply_morph_weights(d: _Doc, gmesh: gl.Mesh, prim: gl.Primitive, v: np.ndarray, n):
+    """Positions and normals with the mesh's default morph-target weights applied (what
+    the file shows at rest). The targets themselves (facial expressions, correctives)
+    have no place in a SkinnedMesh and are left out, with a warning."""
+    targets = prim.targets or []
+    if not targets:
+        return v, n
+    weights = list(gmesh.weights or [])
+    for k, target in enumerate(targets):
+        w = float(weights[k]) if k < len(weights) else 0.0
+        if w == 0.0:
+            continue
+        get = target.get if isinstance(target, dict) else (lambda key, t=target: getattr(t, key, None))
+        if get("POSITION") is not None:
+            v = v + w * d.accessor(get("POSITION")).astype(np.float64)
+        if n is not None and get("NORMAL") is not None:
+            n = n + w * d.accessor(get("NORMAL")).astype(np.float64)
+            n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    warnings.warn(f"{d.name}: mesh {gmesh.name or ''!r} has {len(targets)} morph targets (blend shapes); "
+                  f"their default weights are applied and the targets left out", GltfWarning, stacklevel=5)
+    return v, n
 
 
 def _concatenate(parts: list[dict]):

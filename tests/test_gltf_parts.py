@@ -536,3 +536,21 @@ def test_double_sided_parts_are_drawn_from_behind(tmp_path, gltf_validator):
             assert g.ctx.error == "GL_NO_ERROR"
         seen[sides] = silhouette(depth).mean()
     assert seen[False] == 0 and seen[True] > 0.1
+
+
+def test_morph_targets_default_weights_shape_the_rest_pose(tmp_path):
+    d = _Doc()
+    chain = _chain(d)
+    skin = _skin(d, chain, _world(REST_R))
+    v, f, j, w = _strip()
+    prim = d.primitive(v, j, w, f)
+    lift = np.tile([0.0, 0.0, 0.1], (len(v), 1)).astype(np.float32)
+    prim.targets = [{"POSITION": d.accessor(lift, 5126, "VEC3")}, {"POSITION": d.accessor(2 * lift, 5126, "VEC3")}]
+    d.doc.meshes.append(gl.Mesh(name="face", primitives=[prim], weights=[0.5, 0.0]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always", gltf.GltfWarning)
+        avatar, _ = gltf.read(d.save(tmp_path / "morph.glb"))
+    assert np.allclose(avatar.mesh.vertices, v + [0.0, 0.0, 0.05], atol=1e-6)
+    assert any("mesh 'face' has 2 morph targets" in str(m.message) for m in said)
