@@ -59,7 +59,11 @@ _COMPONENT = {5120: np.int8, 5121: np.uint8, 5122: np.int16, 5123: np.uint16,
               5125: np.uint32, 5126: np.float32}
 _NCOMP = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT2": 4, "MAT3": 9, "MAT4": 16}
 _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
-_SUPPORTED_EXTENSIONS: frozenset[str] = frozenset()
+#: Extensions a file may require: quantized attributes (gltfpack's default output: integer
+#: positions dequantized through the inverse bind matrices or node transforms, normalised
+#: texture coordinates, normals and weights, all read through the accessors) and texture
+#: transforms (which gltfpack uses to dequantize texture coordinates).
+_SUPPORTED_EXTENSIONS: frozenset[str] = frozenset({"KHR_mesh_quantization", "KHR_texture_transform"})
 
 
 class GltfError(ValueError):

@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import pygltflib as gl
+import pytest
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
@@ -554,3 +555,59 @@ def test_morph_targets_default_weights_shape_the_rest_pose(tmp_path):
         avatar, _ = gltf.read(d.save(tmp_path / "morph.glb"))
     assert np.allclose(avatar.mesh.vertices, v + [0.0, 0.0, 0.05], atol=1e-6)
     assert any("mesh 'face' has 2 morph targets" in str(m.message) for m in said)
+
+
+def test_a_quantized_file_reads_as_its_float_original(tmp_path):
+    # KHR_mesh_quantization as gltfpack writes it: int16 positions whose scale is folded
+    # into the inverse bind matrices, normalised uint16 texture coordinates scaled back by
+    # KHR_texture_transform, normalised uint8 weights.
+    info = _character(tmp_path / "float.glb")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gltf.GltfWarning)
+        reference, clips = gltf.read(tmp_path / "float.glb")
+    d = _Doc()
+    chain = _chain(d)
+    step = 1e-4                                             # metres per position unit
+    v, f, j, w = _strip()
+    q = np.round(v / step).astype(np.int16)
+    ibm = (np.linalg.inv(info["rest_world"]) @ np.diag([step, step, step, 1.0])).transpose(0, 2, 1)
+    d.doc.skins.append(gl.Skin(joints=chain, inverseBindMatrices=d.accessor(ibm.reshape(-1, 16).astype(np.float32),
+                                                                             5126, "MAT4")))
+    uv = info["body"][3]
+    quv = np.round(uv / 2.0 * 65535).astype(np.uint16)      # stored as uv / 2, scaled back by 2
+    tex = d.image(_texture_pixels())
+    mat = d.material((1.0, 0.5, 0.25, 1.0), tex)
+    d.doc.materials[mat].pbrMetallicRoughness.baseColorTexture.extensions = {
+        "KHR_texture_transform": {"scale": [2.0, 2.0]}}
+    qw = np.round(w * 255).astype(np.uint8)
+    attrs = gl.Attributes(POSITION=d.accessor(q, 5122, "VEC3"), JOINTS_0=d.accessor(j.astype(np.uint8), 5121, "VEC4"),
+                          WEIGHTS_0=d.accessor(qw, 5121, "VEC4"), TEXCOORD_0=d.accessor(quv, 5123, "VEC2"))
+    d.doc.accessors[attrs.WEIGHTS_0].normalized = True
+    d.doc.accessors[attrs.TEXCOORD_0].normalized = True
+    d.doc.meshes.append(gl.Mesh(primitives=[gl.Primitive(attributes=attrs, material=mat, indices=d.accessor(
+        f.astype(np.uint32).ravel(), 5125, "SCALAR"))]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=0))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    d.doc.extensionsUsed = d.doc.extensionsRequired = ["KHR_mesh_quantization", "KHR_texture_transform"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gltf.GltfWarning)
+        avatar, _ = gltf.read(d.save(tmp_path / "quantized.glb"))
+    n = len(v)
+    assert np.abs(avatar.mesh.vertices - reference.mesh.vertices[:n]).max() <= step
+    assert np.abs(avatar.mesh.uv - uv).max() < 1e-4
+    for t in (0.0, 1.0):
+        assert np.abs(_skinned(avatar, clips[0], t) - _expected_skinned(info, t)[:n]).max() < 2e-3
+
+
+def test_a_file_needing_an_unsupported_extension_is_refused_by_name(tmp_path):
+    d = _Doc()
+    chain = _chain(d)
+    skin = _skin(d, chain, _world(REST_R))
+    v, f, j, w = _strip()
+    d.doc.meshes.append(gl.Mesh(primitives=[d.primitive(v, j, w, f)]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    d.doc.extensionsUsed = d.doc.extensionsRequired = ["KHR_draco_mesh_compression"]
+    path = d.save(tmp_path / "draco.glb")
+    with pytest.raises(gltf.GltfError, match=r"draco.glb: requires unsupported extensions \['KHR_draco_mesh_compression'\]"):
+        gltf.read(path)
