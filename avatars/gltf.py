@@ -10,10 +10,15 @@ otherwise. Avatar metadata and clip settings go into ``extras``.
 ``read(path)`` reads our own files exactly and third-party rigged characters: unnamed
 joints get stable names from their node index, transforms of the nodes above the
 skeleton are applied, node scales are baked into the rest pose, and the mesh is
-re-bound so that its stored vertices are what the rest pose shows (the skinned
-result is unchanged wherever a vertex's bones keep their bind-pose arrangement in the
-rest pose, as in the Khronos samples; linear blending cannot carry a bind pose that
-differs joint by joint exactly into another pose). Weights that do not sum to 1 are
+re-bound so that its stored vertices are what the rest pose shows. When the nodes
+stand in the pose the skins were bound in, up to one rigid motion (the Khronos
+samples: a Z-up to Y-up turn), the mesh is moved by that motion; when they stand in
+another pose (three.js's exporter writes the pose on screen), the rest pose becomes
+the bind pose with the nodes' bone offsets, the mesh is kept as stored, and joints
+that no channel turns hold their node rotations in the clips: either way every pose
+skins exactly as the file does. Only a bind pose that is no rigid pose of the
+skeleton (scaled, other bone offsets) is re-bound by linear blending, which is exact
+in the rest pose only. Weights that do not sum to 1 are
 renormalised, as Blender does. A character made of several skinned meshes (body,
 clothes, hair, eyes) is read as one: every skinned mesh node whose skin's joints hang
 from the same top node as the first one's, on the union of their joints, each mesh
@@ -607,7 +612,7 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
     # -- meshes: each bound by its own skin -------------------------------------
     n_j = len(joint_nodes)
     ibm = np.full((n_j, 4, 4), np.nan)
-    prims, binds = [], []
+    prims, binds, bind_joints = [], [], []
     for node_index in merged:
         node = doc.nodes[node_index]
         skin = doc.skins[node.skin]
@@ -628,6 +633,7 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
             prim["joints"] = to_skeleton[prim["joints"]]
             prims.append(prim)
             binds.append(own)
+            bind_joints.append(to_skeleton)
     ibm[np.isnan(ibm[:, 0, 0])] = np.eye(4)
     # Meshes without a skin under a joint (glasses, a prop in the hand) move rigidly with
     # it: their rest-pose positions, weighted 1 to the nearest joint above them.
@@ -652,6 +658,7 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
             prim["joints"][:, 0] = pos_of_node[k]
             prims.append(prim)
             binds.append(None)                        # already where the rest pose shows it
+            bind_joints.append(np.array([pos_of_node[k]]))
         attached += 1
     if attached:
         note["meshes_attached"] = attached
@@ -679,7 +686,28 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
     bind_error = max((float(np.abs(rest_global @ own - sw).max()) for own, sw in bound),
                      default=0.0) if not plain else 0.0
     rest_ok = all(float(np.abs(rest_global @ own - np.eye(4)).max()) < 1e-5 for own, _ in bound)
-    if rebind and (not plain or not rest_ok):
+    node_rotations = skeleton.rest_rotation
+    in_bind_pose = None
+    if rebind and not rest_ok and all(np.abs(own[jj] - ibm[jj]).max() < 1e-6 * max(1.0, np.abs(ibm[jj]).max())
+                                      for own, jj in zip(binds, bind_joints) if own is not None):
+        in_bind_pose = _bind_pose_skeleton(skeleton, joint_world, ibm)
+    if in_bind_pose is not None:
+        # The nodes stand in another pose than the one the skins were bound in (three.js's
+        # exporter, for one, writes the pose on screen): the rest pose becomes the bind
+        # pose, so the stored mesh is kept as it is, moved only by the one rigid motion
+        # between the skins' space and the nodes', and every pose skins exactly as the
+        # file does (linear re-binding into the nodes' pose would not).
+        old_global = rest_global
+        skeleton, motion = in_bind_pose
+        rest_global = skeleton.rest_global
+        for prim, own, jj in zip(prims, binds, bind_joints):
+            m = motion if own is not None else rest_global[jj[0]] @ np.linalg.inv(old_global[jj[0]])
+            prim["vertices"] = prim["vertices"] @ m[:3, :3].T + m[:3, 3]
+            if prim["normals"] is not None:
+                prim["normals"] = prim["normals"] @ m[:3, :3].T
+        ibm = np.linalg.inv(rest_global)
+        note["rest_pose_from_bind_pose"] = True
+    elif rebind and (not plain or not rest_ok):
         for prim, sw in zip(prims, skin_worlds):
             if sw is not None:
                 prim["vertices"], prim["normals"] = _skin_rest(prim["vertices"], prim["normals"],
@@ -735,9 +763,30 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
     else:
         meta = {"source": d.name, "import": note}
     avatar = Avatar(mesh, skeleton, meta)
-    clips = [_read_animation(d, k, anim, joint_nodes, node_parent, nodes_local, skeleton, plain)
-             for k, anim in enumerate(doc.animations)]
+    clips = [_read_animation(d, k, anim, joint_nodes, node_parent, nodes_local, skeleton, plain,
+                             node_rotations) for k, anim in enumerate(doc.animations)]
     return avatar, [c for c in clips if c is not None]
+
+
+def _bind_pose_skeleton(skeleton: Skeleton, joint_world: np.ndarray, ibm: np.ndarray):
+    """``skeleton`` posed as the skin's inverse bind matrices ``ibm`` (J, 4, 4) say it was
+    bound, and the rigid motion (4, 4) from the skin's space to the nodes' (the root's
+    ``joint_world @ ibm``); None when the nodes stand in the bind pose up to that one
+    motion (re-binding is exact then), or when the bind pose is no rigid pose of this
+    skeleton (scaled, or with other bone offsets)."""
+    m = joint_world @ ibm
+    if np.abs(m - m[0]).max() < 1e-5:
+        return None
+    motion = m[0]
+    t, r, s = quat.decompose_trs(motion[None] @ np.linalg.inv(ibm))
+    motion_scale = quat.decompose_trs(motion)[2]
+    if np.any(s <= 0) or np.abs(s - 1.0).max() > 1e-4 or np.abs(motion_scale - 1.0).max() > 1e-4:
+        return None
+    trans, rots = _local_from_world(np.asarray(skeleton.parents), t, r)
+    size = max(float(np.ptp(t, axis=0).max()), 1e-6)
+    if np.abs(trans[1:] - skeleton.rest_translation[1:]).max() > 1e-4 * size:
+        return None
+    return Skeleton(skeleton.names, skeleton.parents, skeleton.rest_translation, rots), motion
 
 
 def _skeleton_from_world(d: _Doc, names, parents, world: np.ndarray) -> Skeleton:
@@ -1016,7 +1065,10 @@ def _frame_times(d: _Doc, inputs: list[np.ndarray], fps_hint: float | None):
 
 
 def _read_animation(d: _Doc, k: int, anim: gl.Animation, joint_nodes, node_parent,
-                    nodes_local, skeleton: Skeleton, plain: bool) -> Clip | None:
+                    nodes_local, skeleton: Skeleton, plain: bool, node_rotations=None) -> Clip | None:
+    """One animation as a clip. ``node_rotations`` (J, 4): the joints' rotations in the
+    nodes (what a joint no channel turns holds; the skeleton's rest rotations when
+    None)."""
     name = anim.name or f"animation{k}"
     slot = {n: i for i, n in enumerate(joint_nodes)}
     channels, inputs = [], []
@@ -1050,7 +1102,8 @@ def _read_animation(d: _Doc, k: int, anim: gl.Animation, joint_nodes, node_paren
         return _sample_channel(t_in, out, interp, times, rotation)
 
     if plain:
-        rot = np.broadcast_to(skeleton.rest_rotation, (n_t, n_j, 4)).copy()
+        held = skeleton.rest_rotation if node_rotations is None else node_rotations
+        rot = np.broadcast_to(held, (n_t, n_j, 4)).copy()
         root = np.broadcast_to(skeleton.rest_translation[0], (n_t, 3)).copy()
         for node, path, t_in, out, interp in channels:
             j = slot.get(node)

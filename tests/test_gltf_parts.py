@@ -611,3 +611,48 @@ def test_a_file_needing_an_unsupported_extension_is_refused_by_name(tmp_path):
     path = d.save(tmp_path / "draco.glb")
     with pytest.raises(gltf.GltfError, match=r"draco.glb: requires unsupported extensions \['KHR_draco_mesh_compression'\]"):
         gltf.read(path)
+
+
+def test_nodes_in_another_pose_than_the_bind_pose_skin_exactly(tmp_path):
+    # The skin was bound in REST_R's pose; the nodes stand elsewhere (the mid joint
+    # turned 40 degrees about x, the tip 25 degrees about z: what three.js's exporter
+    # writes mid-animation). Only the mid joint is animated, so the tip holds its
+    # node rotation throughout.
+    posed_r = Rotation.from_quat(np.stack([
+        REST_R[0].as_quat(), (REST_R[1] * Rotation.from_euler("x", 40, degrees=True)).as_quat(),
+        (REST_R[2] * Rotation.from_euler("z", 25, degrees=True)).as_quat()]))
+    d = _Doc()
+    chain = _chain(d, posed_r)
+    bind_world = _world(REST_R)
+    skin = _skin(d, chain, bind_world)
+    v, f, j, w = _strip()
+    mat = d.material((1.0, 1.0, 1.0, 1.0))
+    d.doc.meshes.append(gl.Mesh(primitives=[d.primitive(v, j, w, f, mat)]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    gv = np.array([[-0.05, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 0.05, 0.0]])
+    d.doc.meshes.append(gl.Mesh(primitives=[gl.Primitive(attributes=gl.Attributes(
+        POSITION=d.accessor(gv.astype(np.float32), 5126, "VEC3")),
+        indices=d.accessor(np.array([0, 1, 2], np.uint32), 5125, "SCALAR"), material=mat)]))
+    d.doc.nodes.append(gl.Node(mesh=1, translation=[0.0, 0.1, 0.1]))
+    d.doc.nodes[chain[2]].children.append(len(d.doc.nodes) - 1)
+    times = d.accessor(np.array([0.0, 1.0], np.float32), 5126, "SCALAR")
+    keys = (REST_R[1] * Rotation.from_euler("x", [[0.0], [60.0]], degrees=True)).as_quat().astype(np.float32)
+    d.doc.animations.append(gl.Animation(name="bend", samplers=[gl.AnimationSampler(
+        input=times, output=d.accessor(keys, 5126, "VEC4"))], channels=[gl.AnimationChannel(
+            sampler=0, target=gl.AnimationChannelTarget(node=chain[1], path="rotation"))]))
+    avatar, clips = gltf.read(d.save(tmp_path / "posed.glb"))
+    assert avatar.meta["import"]["rest_pose_from_bind_pose"] is True
+    assert np.abs(avatar.mesh.vertices[:len(v)] - v).max() < 1e-6          # the stored mesh, unmoved
+    for t in (0.0, 0.5, 1.0):
+        q = Rotation.from_quat(keys)
+        mid = q[0] * Rotation.from_rotvec(t * (q[0].inv() * q[1]).as_rotvec())
+        world = _world(Rotation.from_quat(np.stack([posed_r[0].as_quat(), mid.as_quat(), posed_r[2].as_quat()])))
+        m = np.einsum("vk,vkij->vij", w, (world @ np.linalg.inv(bind_world))[j])
+        want = np.einsum("vij,vj->vi", m[:, :3, :3], v) + m[:, :3, 3]
+        local = np.eye(4)
+        local[:3, 3] = (0.0, 0.1, 0.1)
+        g = world[2] @ local
+        want = np.concatenate([want, gv @ g[:3, :3].T + g[:3, 3]])
+        err = np.abs(_skinned(avatar, clips[0], t) - want).max()
+        assert err < 1e-5, (t, err)
