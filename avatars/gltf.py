@@ -555,35 +555,76 @@ def _top(node_parent: np.ndarray, n: int) -> int:
     return n
 
 
+@dataclass
+class _Rig:
+    """The skeleton a file's skinned meshes share, and the node data reading needs."""
+
+    joint_nodes: list[int]
+    pos_of_node: dict
+    node_parent: np.ndarray
+    nodes_local: np.ndarray
+    world: np.ndarray
+    plain: bool
+    skeleton: Skeleton
+
+    @property
+    def joint_world(self) -> np.ndarray:
+        return self.world[self.joint_nodes]
+
+
 def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
+    """The avatar and clips of a parsed document, in stages: which meshes, the skeleton,
+    the meshes' parts, their binding, their look."""
     doc = d.doc
-    skinned = [i for i, n in enumerate(doc.nodes) if n.mesh is not None and n.skin is not None]
-    if not skinned:
-        raise d.fail("no skinned mesh (a node with both 'mesh' and 'skin')")
-    ours = isinstance(doc.extras, dict) and EXTRAS_KEY in doc.extras
     note: dict = {}
     node_parent = _node_parents(d)
+    merged, skin_lists = _merged_nodes(d, node_parent, note)
+    rig = _read_skeleton(d, merged, skin_lists, node_parent, note)
+    prims, binds, bind_joints, ibm, attached = _read_parts(d, rig, merged, skin_lists, note)
+    _clean_influences(d, prims, note)
+    node_rotations = rig.skeleton.rest_rotation
+    several = len(merged) > 1 or attached > 0
+    skeleton, ibm = _bind(d, rig, prims, binds, bind_joints, ibm, rebind, several, note)
+    verts, normals, faces, jts, wts, look = _appearance(d, prims, note)
+    mesh = SkinnedMesh(verts.astype(np.float32), faces, jts, wts, ibm, normals=normals, **look)
+    if isinstance(doc.extras, dict) and EXTRAS_KEY in doc.extras:     # our own file
+        meta = doc.extras[EXTRAS_KEY].get("meta", {}) or {}
+    else:
+        meta = {"source": d.name, "import": note}
+    avatar = Avatar(mesh, skeleton, meta)
+    clips = [_read_animation(d, k, anim, rig.joint_nodes, node_parent, rig.nodes_local, skeleton, rig.plain,
+                             node_rotations) for k, anim in enumerate(doc.animations)]
+    return avatar, [c for c in clips if c is not None]
 
-    # -- which meshes: every skinned mesh node whose skin is a part of the first one's
-    #    skeleton (the same top node: a character's body, hair, clothes, eyes) -----
+
+def _merged_nodes(d: _Doc, node_parent: np.ndarray, note: dict) -> tuple[list[int], dict]:
+    """The skinned mesh nodes read: every one whose skin's joints hang from the first
+    one's top node (a character's body, hair, clothes, eyes); and each node's skin
+    joints."""
+    skinned = [i for i, n in enumerate(d.doc.nodes) if n.mesh is not None and n.skin is not None]
+    if not skinned:
+        raise d.fail("no skinned mesh (a node with both 'mesh' and 'skin')")
     skin_lists = {n: _skin_joint_list(d, n) for n in skinned}
     top = _top(node_parent, skin_lists[skinned[0]][0])
     merged = [n for n in skinned if all(_top(node_parent, j) == top for j in skin_lists[n])]
     if len(merged) < len(skinned):
         warnings.warn(f"{d.name}: {len(skinned) - len(merged)} of {len(skinned)} skinned mesh nodes "
                       f"belong to another skeleton than node {skinned[0]}'s and are left out",
-                      GltfWarning, stacklevel=3)
+                      GltfWarning, stacklevel=4)
     if len(merged) > 1:
         note["meshes_merged"] = len(merged)
+    return merged, skin_lists
 
-    # -- skeleton: the joints of those skins in topological order ---------------
+
+def _read_skeleton(d: _Doc, merged: list[int], skin_lists: dict, node_parent: np.ndarray, note: dict) -> _Rig:
+    """The joints of the merged skins, in topological order, as the nodes stand."""
+    doc = d.doc
     skin_joints: list[int] = []
     for n in merged:
         skin_joints += [j for j in skin_lists[n] if j not in skin_joints]
     order = _topological_order(skin_joints, node_parent)
     joint_nodes = [skin_joints[k] for k in order]
     pos_of_node = {n: i for i, n in enumerate(joint_nodes)}
-
     parents, direct = [], True
     for n in joint_nodes:
         p = node_parent[n]
@@ -596,27 +637,34 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
     names = _unique_names([doc.nodes[n].name for n in joint_nodes], joint_nodes)
     nodes_local = np.stack([_local_matrix(n) for n in doc.nodes])
     world = _world_matrices(d, node_parent, nodes_local)
-    joint_world = world[joint_nodes]
     scales = np.linalg.norm(nodes_local[joint_nodes][:, :3, :3], axis=1)
     has_matrix = any(doc.nodes[n].matrix is not None for n in joint_nodes)
-    plain = direct and not has_matrix and np.all(np.abs(scales - 1) < 1e-6)
-
+    plain = bool(direct and not has_matrix and np.all(np.abs(scales - 1) < 1e-6))
     if plain:
         trans = np.array([doc.nodes[n].translation or (0, 0, 0) for n in joint_nodes], np.float64)
         rots = np.array([doc.nodes[n].rotation or (0, 0, 0, 1) for n in joint_nodes], np.float64)
         skeleton = Skeleton(names, parents, trans, rots)
     else:
-        skeleton = _skeleton_from_world(d, names, parents, joint_world)
+        skeleton = _skeleton_from_world(d, names, parents, world[joint_nodes])
         note["node_transforms_baked"] = True
+    return _Rig(joint_nodes, pos_of_node, node_parent, nodes_local, world, plain, skeleton)
 
-    # -- meshes: each bound by its own skin -------------------------------------
-    n_j = len(joint_nodes)
+
+def _read_parts(d: _Doc, rig: _Rig, merged: list[int], skin_lists: dict, note: dict):
+    """The primitives of the merged skinned meshes, each with its skin's inverse bind
+    matrices on the skeleton's joints (``binds``, (J, 4, 4)) and joints (``bind_joints``),
+    then those of the meshes without a skin under a joint (glasses, a prop in the hand:
+    their rest-pose positions, weighted 1 to the nearest joint above them; ``binds``
+    None). Also the skeleton's inverse bind matrices (each joint's from the first skin
+    that has it) and how many meshes were attached."""
+    doc = d.doc
+    n_j = len(rig.joint_nodes)
     ibm = np.full((n_j, 4, 4), np.nan)
     prims, binds, bind_joints = [], [], []
     for node_index in merged:
         node = doc.nodes[node_index]
         skin = doc.skins[node.skin]
-        to_skeleton = np.array([pos_of_node[j] for j in skin_lists[node_index]], np.int64)
+        to_skeleton = np.array([rig.pos_of_node[j] for j in skin_lists[node_index]], np.int64)
         k = len(to_skeleton)
         ibm_raw = (d.accessor(skin.inverseBindMatrices).reshape(-1, 4, 4).transpose(0, 2, 1)
                    if skin.inverseBindMatrices is not None else np.tile(np.eye(4), (k, 1, 1)))
@@ -635,19 +683,17 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
             binds.append(own)
             bind_joints.append(to_skeleton)
     ibm[np.isnan(ibm[:, 0, 0])] = np.eye(4)
-    # Meshes without a skin under a joint (glasses, a prop in the hand) move rigidly with
-    # it: their rest-pose positions, weighted 1 to the nearest joint above them.
     attached, loose = 0, 0
     for node_index, node in enumerate(doc.nodes):
         if node.mesh is None or node.skin is not None:
             continue
         k = node_index
-        while k >= 0 and k not in pos_of_node:
-            k = int(node_parent[k])
+        while k >= 0 and k not in rig.pos_of_node:
+            k = int(rig.node_parent[k])
         if k < 0:
             loose += 1
             continue
-        m = world[node_index]
+        m = rig.world[node_index]
         for prim in _read_primitives(d, doc.meshes[node.mesh], skinned=False):
             prim["vertices"] = prim["vertices"] @ m[:3, :3].T + m[:3, 3]
             if prim["normals"] is not None:
@@ -655,17 +701,22 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
                 prim["normals"] = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
             if np.linalg.det(m[:3, :3]) < 0:
                 prim["faces"] = prim["faces"][:, ::-1].copy()
-            prim["joints"][:, 0] = pos_of_node[k]
+            prim["joints"][:, 0] = rig.pos_of_node[k]
             prims.append(prim)
             binds.append(None)                        # already where the rest pose shows it
-            bind_joints.append(np.array([pos_of_node[k]]))
+            bind_joints.append(np.array([rig.pos_of_node[k]]))
         attached += 1
     if attached:
         note["meshes_attached"] = attached
     if loose:
         warnings.warn(f"{d.name}: {loose} mesh nodes have no skin and hang from no joint of the "
-                      f"skeleton; they are left out", GltfWarning, stacklevel=3)
+                      f"skeleton; they are left out", GltfWarning, stacklevel=4)
+    return prims, binds, bind_joints, ibm, attached
 
+
+def _clean_influences(d: _Doc, prims: list[dict], note: dict) -> None:
+    """Each primitive's influences as 4 per vertex summing to 1 (renormalised where the
+    file's did not, as Blender does), unused slots naming joint 0."""
     renormalized = 0
     for prim in prims:
         jts, wts = prim["joints"], prim["weights"]
@@ -678,15 +729,20 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
     if renormalized:
         note["renormalized_weights"] = renormalized
         warnings.warn(f"{d.name}: renormalised the weights of {renormalized} vertices "
-                      f"that did not sum to 1", GltfWarning, stacklevel=3)
+                      f"that did not sum to 1", GltfWarning, stacklevel=4)
 
+
+def _bind(d: _Doc, rig: _Rig, prims, binds, bind_joints, ibm, rebind: bool, several: bool, note: dict):
+    """The rest pose and inverse bind matrices the parts are read in (module doc); moves
+    the parts' vertices and normals there. Returns ``(skeleton, ibm)``."""
+    skeleton, plain = rig.skeleton, rig.plain
+    joint_world = rig.joint_world
     rest_global = skeleton.rest_global
     skin_worlds = [None if own is None else joint_world @ own for own in binds]
     bound = [(own, sw) for own, sw in zip(binds, skin_worlds) if own is not None]
     bind_error = max((float(np.abs(rest_global @ own - sw).max()) for own, sw in bound),
                      default=0.0) if not plain else 0.0
     rest_ok = all(float(np.abs(rest_global @ own - np.eye(4)).max()) < 1e-5 for own, _ in bound)
-    node_rotations = skeleton.rest_rotation
     in_bind_pose = None
     if rebind and not rest_ok and all(np.abs(own[jj] - ibm[jj]).max() < 1e-6 * max(1.0, np.abs(ibm[jj]).max())
                                       for own, jj in zip(binds, bind_joints) if own is not None):
@@ -705,21 +761,27 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
             prim["vertices"] = prim["vertices"] @ m[:3, :3].T + m[:3, 3]
             if prim["normals"] is not None:
                 prim["normals"] = prim["normals"] @ m[:3, :3].T
-        ibm = np.linalg.inv(rest_global)
         note["rest_pose_from_bind_pose"] = True
-    elif rebind and (not plain or not rest_ok):
+        return skeleton, np.linalg.inv(rest_global)
+    if rebind and (not plain or not rest_ok):
         for prim, sw in zip(prims, skin_worlds):
             if sw is not None:
                 prim["vertices"], prim["normals"] = _skin_rest(prim["vertices"], prim["normals"],
                                                                prim["joints"], prim["weights"], sw)
-        ibm = np.linalg.inv(rest_global)
         note["rebound"] = True
-    elif not plain and bind_error > 1e-4:
+        return skeleton, np.linalg.inv(rest_global)
+    if not plain and bind_error > 1e-4:
         raise d.fail("node transforms must be baked to represent this skeleton; "
                      "read it with rebind=True")
-    elif (len(merged) > 1 or attached) and not rest_ok:
+    if several and not rest_ok:
         raise d.fail("the meshes are bound in different poses; read them with rebind=True")
+    return skeleton, ibm
 
+
+def _appearance(d: _Doc, prims: list[dict], note: dict):
+    """The parts as one mesh's arrays and one material: ``(vertices, normals, faces,
+    joints, weights, look)``, ``look`` the SkinnedMesh keywords of colour, texture and
+    the rest (parts with different materials combined: :mod:`avatars.materials`)."""
     looks, keys = [], {}
     for prim in prims:
         key = prim["material"]
@@ -735,37 +797,29 @@ def _read_doc(d: _Doc, rebind: bool) -> tuple[Avatar, list[Clip]]:
             prim["uv"] = uv
     looks = [look for look, _, _ in looks]
     verts, normals, faces, colors, uv, jts, wts, part = _concatenate(prims)
-    vertex_look = np.array([keys[prim["material"]] for prim in prims])[part]
     if len(looks) == 1:
         texture, base_color = looks[0].texture, looks[0].factor
         if uv is None:
             texture = None
         cutoff, approximated = mask_cutoff(looks)
     else:
-        look = combine_looks(looks, vertex_look, uv, colors)
-        uv, colors, texture, base_color = look.uv, look.colors, look.texture, look.base_color
-        cutoff, approximated = look.alpha_cutoff, look.approximated
+        vertex_look = np.array([keys[prim["material"]] for prim in prims])[part]
+        combined = combine_looks(looks, vertex_look, uv, colors)
+        uv, colors, texture, base_color = combined.uv, combined.colors, combined.texture, combined.base_color
+        cutoff, approximated = combined.alpha_cutoff, combined.approximated
         note["materials_combined"] = len(looks)
-        if look.wrapped:
-            note["texture_coordinates_wrapped"] = look.wrapped
-            warnings.warn(f"{d.name}: {look.wrapped} texture coordinates outside [0, 1] (a tiling "
+        if combined.wrapped:
+            note["texture_coordinates_wrapped"] = combined.wrapped
+            warnings.warn(f"{d.name}: {combined.wrapped} texture coordinates outside [0, 1] (a tiling "
                           f"texture) were wrapped into one atlas tile; triangles across a tile's "
-                          f"border show the wrong texels", GltfWarning, stacklevel=3)
+                          f"border show the wrong texels", GltfWarning, stacklevel=4)
     if approximated:
         note["alpha_cutoff_approximated"] = cutoff
         warnings.warn(f"{d.name}: blended transparency, or cut-outs with different cutoffs, drawn as "
-                      f"one cut-out at alpha {cutoff:g}", GltfWarning, stacklevel=3)
-    mesh = SkinnedMesh(verts.astype(np.float32), faces, jts, wts, ibm, normals=normals,
-                       colors=colors, uv=uv, texture=texture, base_color=base_color, alpha_cutoff=cutoff,
-                       double_sided=any(lk.double_sided for lk in looks))
-    if ours:
-        meta = doc.extras[EXTRAS_KEY].get("meta", {}) or {}
-    else:
-        meta = {"source": d.name, "import": note}
-    avatar = Avatar(mesh, skeleton, meta)
-    clips = [_read_animation(d, k, anim, joint_nodes, node_parent, nodes_local, skeleton, plain,
-                             node_rotations) for k, anim in enumerate(doc.animations)]
-    return avatar, [c for c in clips if c is not None]
+                      f"one cut-out at alpha {cutoff:g}", GltfWarning, stacklevel=4)
+    look = {"colors": colors, "uv": uv, "texture": texture, "base_color": base_color, "alpha_cutoff": cutoff,
+            "double_sided": any(lk.double_sided for lk in looks)}
+    return verts, normals, faces, jts, wts, look
 
 
 def _bind_pose_skeleton(skeleton: Skeleton, joint_world: np.ndarray, ibm: np.ndarray):
