@@ -67,8 +67,9 @@ _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 #: Extensions a file may require: quantized attributes (gltfpack's default output: integer
 #: positions dequantized through the inverse bind matrices or node transforms, normalised
 #: texture coordinates, normals and weights, all read through the accessors) and texture
-#: transforms (which gltfpack uses to dequantize texture coordinates).
-_SUPPORTED_EXTENSIONS: frozenset[str] = frozenset({"KHR_mesh_quantization", "KHR_texture_transform"})
+#: transforms (which gltfpack uses to dequantize texture coordinates), and WebP images.
+_SUPPORTED_EXTENSIONS: frozenset[str] = frozenset({"KHR_mesh_quantization", "KHR_texture_transform",
+                                                   "EXT_texture_webp"})
 
 
 class GltfError(ValueError):
@@ -1028,7 +1029,11 @@ def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarra
         return Look(None, factor, mode, cutoff, sides), 0, None
     tex_coord, transform = _uv_transform(pbr.baseColorTexture)
     try:
-        source = d.doc.textures[pbr.baseColorTexture.index].source
+        texture = d.doc.textures[pbr.baseColorTexture.index]
+        source = texture.source
+        webp = (texture.extensions or {}).get("EXT_texture_webp")
+        if webp and webp.get("source") is not None:
+            source = webp["source"]         # WebP where the file offers it (Pillow reads it)
         image = d.doc.images[source]
     except (IndexError, TypeError):
         raise d.fail("base-colour texture refers to a missing texture or image") from None

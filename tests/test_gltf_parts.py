@@ -656,3 +656,27 @@ def test_nodes_in_another_pose_than_the_bind_pose_skin_exactly(tmp_path):
         want = np.concatenate([want, gv @ g[:3, :3].T + g[:3, 3]])
         err = np.abs(_skinned(avatar, clips[0], t) - want).max()
         assert err < 1e-5, (t, err)
+
+
+def test_a_webp_only_texture_is_read(tmp_path):
+    # EXT_texture_webp with no PNG fallback (the extension required): the texture's
+    # image comes from the extension's source.
+    d = _Doc()
+    chain = _chain(d)
+    skin = _skin(d, chain, _world(REST_R))
+    pixels = _texture_pixels()
+    webp = io.BytesIO()
+    Image.fromarray(pixels).save(webp, format="WEBP", lossless=True)
+    data = webp.getvalue()
+    d.doc.bufferViews.append(gl.BufferView(buffer=0, byteOffset=len(d.blob), byteLength=len(data)))
+    d.blob += data
+    d.doc.images.append(gl.Image(bufferView=len(d.doc.bufferViews) - 1, mimeType="image/webp"))
+    d.doc.textures.append(gl.Texture(extensions={"EXT_texture_webp": {"source": 0}}))
+    mat = d.material((1.0, 1.0, 1.0, 1.0), 0)
+    v, f, j, w = _strip()
+    d.doc.meshes.append(gl.Mesh(primitives=[d.primitive(v, j, w, f, mat, np.full((len(v), 2), 0.5))]))
+    d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
+    d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
+    d.doc.extensionsUsed = d.doc.extensionsRequired = ["EXT_texture_webp"]
+    avatar, _ = gltf.read(d.save(tmp_path / "webp.glb"))
+    assert np.array_equal(avatar.mesh.texture, pixels)
