@@ -51,7 +51,7 @@ from motions.atomic import write_bytes
 from motions.skeleton import sanitize_name
 
 from .avatar import Avatar
-from .materials import Look, combine_looks, mask_cutoff
+from .materials import Look, combine_looks
 from .mesh import INFLUENCES, WEIGHT_SUM_TOLERANCE, SkinnedMesh, normalize_weights, vertex_normals
 from .srgb import linear_to_srgb, srgb_to_linear
 
@@ -798,28 +798,21 @@ def _appearance(d: _Doc, prims: list[dict], note: dict):
             prim["uv"] = uv
     looks = [look for look, _, _ in looks]
     verts, normals, faces, colors, uv, jts, wts, part = _concatenate(prims)
-    if len(looks) == 1:
-        texture, base_color = looks[0].texture, looks[0].factor
-        if uv is None:
-            texture = None
-        cutoff, approximated = mask_cutoff(looks)
-    else:
-        vertex_look = np.array([keys[prim["material"]] for prim in prims])[part]
-        combined = combine_looks(looks, vertex_look, uv, colors)
-        uv, colors, texture, base_color = combined.uv, combined.colors, combined.texture, combined.base_color
-        cutoff, approximated = combined.alpha_cutoff, combined.approximated
+    vertex_look = np.array([keys[prim["material"]] for prim in prims])[part]
+    c = combine_looks(looks, vertex_look, uv, colors)
+    if len(looks) > 1:
         note["materials_combined"] = len(looks)
-        if combined.wrapped:
-            note["texture_coordinates_wrapped"] = combined.wrapped
-            warnings.warn(f"{d.name}: {combined.wrapped} texture coordinates outside [0, 1] (a tiling "
-                          f"texture) were wrapped into one atlas tile; triangles across a tile's "
-                          f"border show the wrong texels", GltfWarning, stacklevel=4)
-    if approximated:
-        note["alpha_cutoff_approximated"] = cutoff
+    if c.wrapped:
+        note["texture_coordinates_wrapped"] = c.wrapped
+        warnings.warn(f"{d.name}: {c.wrapped} texture coordinates outside [0, 1] (a tiling "
+                      f"texture) were wrapped into one atlas tile; triangles across a tile's "
+                      f"border show the wrong texels", GltfWarning, stacklevel=4)
+    if c.approximated:
+        note["alpha_cutoff_approximated"] = c.alpha_cutoff
         warnings.warn(f"{d.name}: blended transparency, or cut-outs with different cutoffs, drawn as "
-                      f"one cut-out at alpha {cutoff:g}", GltfWarning, stacklevel=4)
-    look = {"colors": colors, "uv": uv, "texture": texture, "base_color": base_color, "alpha_cutoff": cutoff,
-            "double_sided": any(lk.double_sided for lk in looks)}
+                      f"one cut-out at alpha {c.alpha_cutoff:g}", GltfWarning, stacklevel=4)
+    look = {"colors": c.colors, "uv": c.uv, "texture": c.texture, "base_color": c.base_color,
+            "alpha_cutoff": c.alpha_cutoff, "double_sided": c.double_sided}
     return verts, normals, faces, jts, wts, look
 
 

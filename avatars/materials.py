@@ -67,8 +67,8 @@ class Combined:
     colours (V, 4) uint8 sRGB or None, the texture (H, W, C) uint8 or None, the base
     colour factor that goes with them, the alpha cutoff (:func:`mask_cutoff`; the
     opaque parts' alpha is set to 1, as glTF ignores it), whether that cutoff stands in
-    for blending or other cutoffs (``approximated``), and ``wrapped``: vertices whose
-    texture coordinates lay outside [0, 1] and were wrapped."""
+    for blending or other cutoffs (``approximated``), ``wrapped``: vertices whose
+    texture coordinates lay outside [0, 1] and were wrapped, and ``double_sided``."""
 
     uv: np.ndarray | None
     colors: np.ndarray | None
@@ -77,6 +77,7 @@ class Combined:
     wrapped: int
     alpha_cutoff: float | None = None
     approximated: bool = False
+    double_sided: bool = False
 
 
 #: Side of the solid block an untextured part gets in a combined atlas (texels).
@@ -121,7 +122,8 @@ def pack_images(images: list[np.ndarray], padding: int = 4):
 
 def combine_looks(looks: list[Look], vertex_look: np.ndarray, uv: np.ndarray | None,
                   colors: np.ndarray | None, *, padding: int = 4, max_size: int = 8192) -> Combined:
-    """One mesh's appearance from the ``looks`` of its parts (module doc).
+    """One mesh's appearance from the ``looks`` of its parts (module doc); one look is
+    kept as it is (its texture needs ``uv``).
 
     vertex_look: (V,) index into ``looks`` of each vertex's part; uv: (V, 2) glTF
     texture coordinates (origin top-left) or None; colors: (V, 4) uint8 sRGB or None.
@@ -130,6 +132,10 @@ def combine_looks(looks: list[Look], vertex_look: np.ndarray, uv: np.ndarray | N
     vertex_look = np.asarray(vertex_look, np.int64)
     n = len(vertex_look)
     cutoff, approximated = mask_cutoff(looks)
+    sides = any(lk.double_sided for lk in looks)
+    if len(looks) == 1:
+        texture = looks[0].texture if uv is not None else None
+        return Combined(uv, colors, texture, tuple(looks[0].factor), 0, cutoff, approximated, sides)
     opaque_look = np.array([lk.alpha_mode == "OPAQUE" for lk in looks])
     if cutoff is not None and colors is not None:
         colors = colors.copy()
@@ -144,7 +150,7 @@ def combine_looks(looks: list[Look], vertex_look: np.ndarray, uv: np.ndarray | N
         rgba[opaque_look[vertex_look], 3] = 1.0
         rgba[:, :3] = linear_to_srgb(np.clip(rgba[:, :3], 0.0, 1.0))
         out = np.round(np.clip(rgba, 0.0, 1.0) * 255).astype(np.uint8)
-        return Combined(uv, out, None, (1.0, 1.0, 1.0, 1.0), 0, cutoff, approximated)
+        return Combined(uv, out, None, (1.0, 1.0, 1.0, 1.0), 0, cutoff, approximated, sides)
     images = [_times_factor(lk.texture, lk.factor) if t
               else _times_factor(np.full((SOLID, SOLID, 4), 255, np.uint8), lk.factor)
               for lk, t in zip(looks, textured)]
@@ -178,7 +184,7 @@ def combine_looks(looks: list[Look], vertex_look: np.ndarray, uv: np.ndarray | N
         new_uv[sel, 1] = (row + part[:, 1] * h) / height
     opaque = all(im[..., 3].min() == 255 for im in images)
     return Combined(new_uv, colors, atlas[..., :3].copy() if opaque else atlas, (1.0, 1.0, 1.0, 1.0), wrapped,
-                    cutoff, approximated)
+                    cutoff, approximated, sides)
 
 
 __all__ = ["Combined", "Look", "combine_looks", "mask_cutoff", "pack_images"]

@@ -191,7 +191,7 @@ def _part(mesh) -> dict:
 def _from_parts(parts: list[dict], source: str) -> _Input:
     """One input mesh from a file's geometries, their materials made one
     (:func:`avatars.materials.combine_looks`)."""
-    from avatars.materials import combine_looks, mask_cutoff
+    from avatars.materials import combine_looks
 
     sizes = [len(p["vertices"]) for p in parts]
     offsets = np.cumsum([0] + sizes)[:-1]
@@ -206,22 +206,16 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
         if p["key"] not in index:
             index[p["key"]] = len(looks)
             looks.append(p["look"])
-    sides = any(lk.double_sided for lk in looks)
-    if len(looks) == 1:
-        look = looks[0]
-        texture = look.texture if uv is not None else None
-        return _Input(v, f, None, colors, uv, texture, look.factor, source=source,
-                      alpha_cutoff=mask_cutoff(looks)[0], double_sided=sides)
     vertex_look = np.repeat([index[p["key"]] for p in parts], sizes)
-    combined = combine_looks(looks, vertex_look, uv, colors)
-    if combined.wrapped:
+    c = combine_looks(looks, vertex_look, uv, colors)
+    if c.wrapped:
         import warnings
 
-        warnings.warn(f"{source}: {combined.wrapped} texture coordinates outside [0, 1] (a tiling "
+        warnings.warn(f"{source}: {c.wrapped} texture coordinates outside [0, 1] (a tiling "
                       f"texture) were wrapped into one atlas tile", UserWarning, stacklevel=3)
-    new_uv = None if combined.uv is None else combined.uv.astype(np.float64)
-    return _Input(v, f, None, combined.colors, new_uv, combined.texture, combined.base_color, source=source,
-                  alpha_cutoff=combined.alpha_cutoff, double_sided=sides)
+    new_uv = None if c.uv is None else np.asarray(c.uv, np.float64)
+    return _Input(v, f, None, c.colors, new_uv, c.texture, c.base_color, source=source,
+                  alpha_cutoff=c.alpha_cutoff, double_sided=c.double_sided)
 
 
 def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
