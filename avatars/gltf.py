@@ -950,11 +950,11 @@ def _apply_morph_weights(d: _Doc, gmesh: gl.Mesh, prim: gl.Primitive, v: np.ndar
         w = float(weights[k]) if k < len(weights) else 0.0
         if w == 0.0:
             continue
-        get = target.get if isinstance(target, dict) else (lambda key, t=target: getattr(t, key, None))
-        if get("POSITION") is not None:
-            v = v + w * d.accessor(get("POSITION")).astype(np.float64)
-        if n is not None and get("NORMAL") is not None:
-            n = n + w * d.accessor(get("NORMAL")).astype(np.float64)
+        target = target if isinstance(target, dict) else vars(target)   # pygltflib keeps them as dicts
+        if target.get("POSITION") is not None:
+            v = v + w * d.accessor(target["POSITION"]).astype(np.float64)
+        if n is not None and target.get("NORMAL") is not None:
+            n = n + w * d.accessor(target["NORMAL"]).astype(np.float64)
             n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     warnings.warn(f"{d.name}: mesh {gmesh.name or ''!r} has {len(targets)} morph targets (blend shapes); "
                   f"their default weights are applied and the targets left out", GltfWarning, stacklevel=5)

@@ -19,7 +19,7 @@ from __future__ import annotations
 import resource
 import time
 import tracemalloc
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -214,7 +214,7 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
         warnings.warn(f"{source}: {c.wrapped} texture coordinates outside [0, 1] (a tiling "
                       f"texture) were wrapped into one atlas tile", UserWarning, stacklevel=3)
     new_uv = None if c.uv is None else np.asarray(c.uv, np.float64)
-    return _Input(v, f, None, c.colors, new_uv, c.texture, c.base_color, source=source,
+    return _Input(v, f, colors=c.colors, uv=new_uv, texture=c.texture, base_color=c.base_color, source=source,
                   alpha_cutoff=c.alpha_cutoff, double_sided=c.double_sided)
 
 
@@ -231,15 +231,14 @@ def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
     remap = np.full(len(src.vertices), -1, np.int64)
     remap[used] = np.arange(len(used))
     pick = (lambda a: None if a is None else np.asarray(a)[used])   # noqa: E731
-    return (_Input(src.vertices[used], remap[faces], pick(src.normals), pick(src.colors), pick(src.uv),
-                   src.texture, src.base_color, src.source, src.alpha_cutoff, src.double_sided),
-            int(drop.sum()))
+    return (replace(src, vertices=src.vertices[used], faces=remap[faces], normals=pick(src.normals),
+                    colors=pick(src.colors), uv=pick(src.uv)), int(drop.sum()))
 
 
 def _from_skinned(mesh: SkinnedMesh, source: str) -> _Input:
     return _Input(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int64), mesh.normals,
-                  mesh.colors, mesh.uv, mesh.texture, mesh.base_color, source, mesh.alpha_cutoff,
-                  mesh.double_sided)
+                  colors=mesh.colors, uv=mesh.uv, texture=mesh.texture, base_color=mesh.base_color,
+                  source=source, alpha_cutoff=mesh.alpha_cutoff, double_sided=mesh.double_sided)
 
 
 def _as_input(mesh, faces) -> _Input:
