@@ -90,7 +90,8 @@ def measure(session: Path, out: Path, regions: bool) -> dict:
     d = surface_distance(m.vertices, m.faces, truth, subject.faces, align=True, samples=SAMPLES)
     res = {"mean": 1000 * d["mean"], "p95": 1000 * d["p95"], "median": 1000 * d["median"], "wall_s": wall,
            "vertices": report.vertex_count, "watertight": report.watertight,
-           "carved": report.surface.get("carved_vertices"), "hull_points": report.surface.get("hull_points")}
+           "carved": report.surface.get("carved_vertices"), "hull_points": report.surface.get("hull_points"),
+           "euler": report.surface.get("euler")}
     if regions and subject.rigged:
         res["regions"] = region_errors(m.vertices, m.faces, truth, subject.faces, vertex_regions(subject),
                                        d["alignment"])
@@ -115,7 +116,8 @@ def main(argv=None) -> int:
         r = measure(Path(session), a.out / f"recon-{subject}", a.regions)
         ok = r["mean"] <= GOAL_MEAN_MM and r["p95"] <= GOAL_P95_MM
         print(f"{subject:10s} mean {r['mean']:.2f} mm  p95 {r['p95']:.2f} mm  median {r['median']:.2f} mm  "
-              f"({r['vertices']} vertices, watertight {r['watertight']}, {r['carved']} carved, "
+              f"({r['vertices']} vertices, watertight {r['watertight']}, Euler characteristic {r['euler']}, "
+              f"{r['carved']} carved, "
               f"{r['hull_points']} hull points; reconstruction {r['wall_s']:.1f} s)  "
               f"goal {GOAL_MEAN_MM:g}/{GOAL_P95_MM:g} mm: {'met' if ok else 'NOT met'}", flush=True)
         for region, (share, mean, p95) in r.get("regions", {}).items():

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from . import registration as reg
 from .fusion import FusionResult, FusionSettings, SensorRig, fuse_recording
@@ -500,14 +501,23 @@ def _register(scans: dict[str, RangeScan], s: ReconstructSettings) -> dict:
 def _piecewise_points(piece, k: int, scan: RangeScan, low: RangeScan, stride: int):
     """The camera-to-world transforms ``(P, 4, 4)`` of a full-resolution scan's parts under
     a piecewise result computed on its subsampled version, and the part ``(N,)`` of each
-    valid pixel: the label of the subsampled pixel it belongs to (unlabelled: the root
-    part, as the result does)."""
+    valid pixel: the label of the subsampled pixel it belongs to, or, where that one is
+    unlabelled or invalid (the rim of a hand, whose subsampled pixel fell off the
+    silhouette), of the nearest labelled subsampled point in space (not in the image,
+    where it may be the arm in front of the hip). A scan without labels is all the root
+    part's, as the result has it."""
     h2, w2 = low.shape
+    labels = np.asarray(piece.labels[k], np.int64)
     lab_low = np.full(h2 * w2, -1, np.int64)
-    lab_low[low.pixel_index] = piece.labels[k]
+    lab_low[low.pixel_index] = labels
     lab_low = lab_low.reshape(h2, w2)
     r, c = np.divmod(scan.pixel_index, scan.shape[1])
     lab = lab_low[np.minimum(r // stride, h2 - 1), np.minimum(c // stride, w2 - 1)]
+    known = labels >= 0
+    if known.any() and (lab < 0).any():
+        miss = np.flatnonzero(lab < 0)
+        _, j = cKDTree(low.points("camera")[known]).query(scan.points("camera")[miss], workers=-1)
+        lab[miss] = labels[known][j]
     return piece.part_transforms[k] @ scan.pose, np.maximum(lab, 0)
 
 

@@ -219,6 +219,9 @@ class PiecewiseSettings:
     part_scale: metres; converts a part's rotation to a displacement for the prior.
     label_max_distance: labels propagate to points at most this far (metres) from a
         labelled point; farther points stay unlabelled and pair with nothing.
+    label_near: points farther than this (metres) from every labelled point are labelled
+        by the nearest part surface (:meth:`BodyParts.label`, the front scan's shapes)
+        instead of their nearest labelled point's part; None: always the nearest point's.
     registration: the outer loop (its gate usually starts small: the rigid result is close).
     """
 
@@ -227,6 +230,7 @@ class PiecewiseSettings:
     root_prior_weight: float | None = None
     part_scale: float = 0.3
     label_max_distance: float = 0.15
+    label_near: float | None = 0.03
     registration: RegistrationSettings = field(default_factory=lambda: RegistrationSettings(
         max_distance_px=(12.0, 3.0), anneal_iterations=6, max_iterations=25, min_iterations=8,
         tolerance_rad=float(np.radians(0.05)), tolerance_m=2e-4))
@@ -280,7 +284,7 @@ class BodyParts:
     names: (P,) part names; parents: (P,) int, parent part (-1 for the root, which
         must be part 0); parents[p] < p.
     joints: (P, 3) the joint linking part p to its parent (the root's: its centre).
-    bones: (B, 2, 3) segments used to label points (nearest segment wins);
+    bones: (B, 2, 3) segments used to label points (:meth:`label`);
     bone_part: (B,) the part each bone belongs to.
     """
 
@@ -319,9 +323,76 @@ class BodyParts:
     def __len__(self) -> int:
         return len(self.names)
 
-    def label(self, points: np.ndarray) -> np.ndarray:
-        """Part index ``(N,)`` of each point: the part of its nearest bone segment."""
-        return self.bone_part[_nearest_segment(np.asarray(points, np.float64), self.bones)]
+    def shapes(self, points: np.ndarray, min_points: int = 20) -> np.ndarray:
+        """(P, 3, 3) float64 each part's cross-section on these surface points, as the
+        quadratic form ``M`` with ``q^T M q = 1`` for offsets ``q`` from the part's bones to
+        its surface (:meth:`label`)."""
+        return self._label(np.asarray(points, np.float64).reshape(-1, 3), None, min_points)[1]
+
+    def label(self, points: np.ndarray, shapes: np.ndarray | None = None, min_points: int = 20) -> np.ndarray:
+        """Part index ``(N,)`` of each surface point: the part whose *surface* is nearest,
+        i.e. the least distance to the part's bones less the part's radius in that
+        direction.
+
+        Nearest-axis labelling gives the upper arm the side of the chest: a point on the
+        breast is 10 cm from the upper arm's axis and 14 cm from the spine's, though it
+        lies on the torso's surface and 8 cm from the arm's. Propagated to the profile
+        views, such labels carried the chest by the arm's correction, 8-14 mm off, and
+        Poisson knotted the two layers into handles. So the points are first labelled by
+        the nearest axis; each part's cross-section is then fitted to the offsets of its
+        points from its bones, as an ellipsoid ``q^T M q = 1`` (least squares; a torso is
+        twice as wide as it is deep), or as a circle of their median distance where that
+        fit is not a proper ellipsoid (parts with fewer than ``min_points`` points get
+        radius 0); and the points are labelled again by their distance less the part's
+        radius along their offset. ``shapes`` (P, 3, 3) gives the cross-sections instead
+        (:meth:`shapes` of other points: the front scan's, for the other views)."""
+        return self._label(np.asarray(points, np.float64).reshape(-1, 3), shapes, min_points)[0]
+
+    def _label(self, p: np.ndarray, shapes, min_points: int) -> tuple[np.ndarray, np.ndarray]:
+        off = _segment_offsets(p, self.bones)                        # (N, B, 3)
+        d = np.linalg.norm(off, axis=2)                              # (N, B)
+        n, n_parts = len(p), len(self)
+        part_d = np.full((n, n_parts), np.inf, np.float32)           # (N, P): nearest bone of each part
+        part_q = np.zeros((n, n_parts, 3), np.float32)
+        rows = np.arange(n)
+        for k in np.unique(self.bone_part):                          # a loop over the parts, not points
+            mine = np.flatnonzero(self.bone_part == k)
+            b = mine[np.argmin(d[:, mine], axis=1)]
+            part_d[:, k] = d[rows, b]
+            part_q[:, k] = off[rows, b]
+        if shapes is None:
+            first = np.argmin(part_d, axis=1)
+            shapes = np.array([_cross_section(part_q[first == k, k], min_points) for k in range(n_parts)])
+        shapes = np.asarray(shapes, np.float64)
+        u = part_q / np.maximum(part_d, 1e-9)[..., None]
+        quad = np.einsum("npi,pij,npj->np", u, shapes, u)            # 1 / radius^2 along each offset
+        radius = np.where(quad > 0, 1.0 / np.sqrt(np.maximum(quad, 1e-12)), 0.0)
+        return np.argmin(part_d - radius, axis=1).astype(np.int64), shapes
+
+
+def _cross_section(q: np.ndarray, min_points: int) -> np.ndarray:
+    """(3, 3) the quadratic form ``M`` of an ellipsoid ``q^T M q = 1`` fitted (linear least
+    squares in M's six entries, held by a 0.1 % ridge toward the sphere of the offsets'
+    median length, which fixes the directions the offsets do not reach: along a bone) to
+    offsets ``q`` (N, 3) from a part's bones to its surface points; that sphere where the
+    fit is not positive definite or its radii leave 0.3-3 times the median; zero (radius
+    0) for fewer than ``min_points``."""
+    q = np.asarray(q, np.float64)
+    if len(q) < min_points:
+        return np.zeros((3, 3))
+    r0 = float(np.median(np.linalg.norm(q, axis=1)))
+    if r0 <= 0:
+        return np.zeros((3, 3))
+    x, y, z = q.T / r0
+    a = np.stack([x * x, y * y, z * z, 2 * x * y, 2 * x * z, 2 * y * z], axis=1)
+    ridge = 1e-3 * len(q)
+    iso = np.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+    m = np.linalg.solve(a.T @ a + ridge * np.eye(6), a.T @ np.ones(len(q)) + ridge * iso)
+    mm = np.array([[m[0], m[3], m[4]], [m[3], m[1], m[5]], [m[4], m[5], m[2]]])
+    ev = np.linalg.eigvalsh(mm)
+    if ev[0] > 0 and np.all((ev ** -0.5 > 0.3) & (ev ** -0.5 < 3.0)):
+        return mm / r0 ** 2
+    return np.eye(3) / r0 ** 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -437,17 +508,17 @@ def initial_turn_poses(front_pose, count: int = 4, step: float = -np.pi / 2) -> 
     return out
 
 
-def _nearest_segment(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
-    """Index of the nearest segment ``(B, 2, 3)`` to each point ``(N, 3)``; chunked."""
+def _segment_offsets(p: np.ndarray, seg: np.ndarray) -> np.ndarray:
+    """Offsets ``(N, B, 3)`` float32 (metres) from each segment ``(B, 2, 3)``'s nearest
+    point to each point ``(N, 3)``; chunked."""
     a = seg[:, 0]
     d = seg[:, 1] - seg[:, 0]
     dd = np.maximum(np.einsum("bi,bi->b", d, d), 1e-18)
-    out = np.empty(len(p), np.int64)
+    out = np.empty((len(p), len(seg), 3), np.float32)
     for s in range(0, len(p), 20000):  # chunks bound memory (N x B x 3), not a per-point loop
         q = p[s:s + 20000, None, :] - a[None]
         t = np.clip(np.einsum("nbi,bi->nb", q, d) / dd, 0.0, 1.0)
-        r = q - t[..., None] * d[None]
-        out[s:s + 20000] = np.argmin(np.einsum("nbi,nbi->nb", r, r), axis=1)
+        out[s:s + 20000] = q - t[..., None] * d[None]
     return out
 
 
@@ -912,10 +983,14 @@ def _collect(views: list[_View], poses: np.ndarray, part_g: np.ndarray | None, g
 
 
 def propagate_labels(points: list[np.ndarray], labels0: np.ndarray, order: list[int],
-                     max_distance: float) -> list[np.ndarray]:
+                     max_distance: float, near: float | None = None, fallback=None) -> list[np.ndarray]:
     """Labels for every scan's world points: scan 0's are given; the others, in
     ``order``, take the label of the nearest already-labelled point (of scan 0 and the
-    scans labelled before them) when it is within ``max_distance`` metres, else -1."""
+    scans labelled before them) when it is within ``max_distance`` metres, else -1.
+    With ``near`` and ``fallback`` (points (M, 3) -> labels (M,)), a point whose nearest
+    labelled point is farther than ``near`` (but within ``max_distance``) takes
+    ``fallback``'s label instead: a nearest neighbour a few centimetres away is as likely
+    on the next part (the back of the chest beside the arm's back) as on its own."""
     out: list[np.ndarray | None] = [None] * len(points)
     out[0] = np.asarray(labels0, np.int64)
     pool_p = [points[0][out[0] >= 0]]
@@ -926,6 +1001,10 @@ def propagate_labels(points: list[np.ndarray], labels0: np.ndarray, order: list[
         d, idx = tree.query(points[k], distance_upper_bound=max_distance)
         ok = np.isfinite(d)
         out[k] = np.where(ok, lab[np.minimum(idx, len(lab) - 1)], -1)
+        if fallback is not None and near is not None:
+            far = ok & (d > near)
+            if far.any():
+                out[k][far] = fallback(points[k][far])
         pool_p.append(points[k][ok])
         pool_l.append(out[k][ok])
     return out
@@ -1006,8 +1085,10 @@ def register_piecewise(scans, rigid, parts: BodyParts, settings: PiecewiseSettin
     poses); parts: the body split of the front scan (scan 0) in the world frame
     (:class:`BodyParts`, e.g. from a fitted skeleton or :func:`estimate_body_parts`).
 
-    Scan 0's points are labelled by the nearest bone; the labels are propagated to the
-    other scans, nearest first (:func:`propagate_labels`). Each part p of each scan
+    Scan 0's points are labelled by the nearest part surface (:meth:`BodyParts.label`);
+    the labels are propagated to the other scans, nearest first (:func:`propagate_labels`;
+    points farther than ``label_near`` from every labelled point are labelled by the part
+    surfaces too). Each part p of each scan
     k >= 1 gets a world-frame rigid correction ``G_kp`` (about its joint), scan 0's stay
     identity; the corrections are solved jointly against part-restricted contour
     correspondences (a part's predicted contour pairs only with the same part's observed
@@ -1026,10 +1107,12 @@ def register_piecewise(scans, rigid, parts: BodyParts, settings: PiecewiseSettin
     views = [_view(sc, k, s.contours) for k, sc in enumerate(scans)]
     k_n, p_n = len(views), len(parts)
     world = [transform_points(poses[k], v.points) for k, v in enumerate(views)]
-    lab0 = parts.label(world[0])
+    shapes = parts.shapes(world[0])
+    lab0 = parts.label(world[0], shapes)
     z0 = poses[0][:3, 2]
     order = sorted(range(1, k_n), key=lambda k: -float(np.dot(poses[k][:3, 2], z0)))
-    labels = propagate_labels(world, lab0, order, ps.label_max_distance)
+    labels = propagate_labels(world, lab0, order, ps.label_max_distance, ps.label_near,
+                              lambda q: parts.label(q, shapes))
     for k, v in enumerate(views):
         v.labels = labels[k]
         img = np.full(v.scan.shape[0] * v.scan.shape[1], -1, np.int64)

@@ -299,3 +299,33 @@ def test_free_space_is_what_a_view_saw_empty():
     free, hull, normals = free_space_vertices(pts, [view], s, hull=True)
     assert len(hull) == 1 and abs(hull[0, 0] - 0.2) < 2 * px and abs(hull[0, 2] + 1.0) < 1e-6
     assert normals[0] @ np.array([1.0, 0, 0]) > 0.99   # pointing away from the subject
+
+
+def test_full_resolution_pixels_take_the_part_of_the_nearest_labelled_point():
+    """Piecewise registration labels the subsampled scan; every full-resolution pixel then
+    takes its subsampled pixel's part. Where that pixel is invalid or unlabelled (a hand's
+    rim, one pixel off the subsampled silhouette), the pixel takes the part of the nearest
+    labelled point in space, not the root part (which carried such rims 45-54 mm off on
+    a full capture) and not the nearest in the image (which may be another part, farther
+    away: the arm in front of the hip)."""
+    from types import SimpleNamespace
+
+    from capture.reconstruct import _piecewise_points, subsample_scan
+    from capture.scan import Intrinsics, RangeScan
+
+    depth = np.zeros((40, 40), np.float32)
+    depth[:, :18] = 1.0          # part 1, near
+    depth[:, 19] = 1.0           # its rim: column 18 is empty, so the subsampled column 9 is too
+    depth[:, 20:] = 1.5          # part 2, behind
+    scan = RangeScan(depth, Intrinsics(50.0, 50.0, 19.5, 19.5), name="rim")
+    low = subsample_scan(scan, 2)
+    low_depth = low.depth.ravel()[low.pixel_index]
+    labels = np.where(low_depth < 1.2, 1, 2)
+    labels[:3] = -1              # a few unlabelled subsampled pixels (of part 1, the first row)
+    piece = SimpleNamespace(labels=[labels], part_transforms=np.tile(np.eye(4), (1, 3, 1, 1)))
+    tf, part = _piecewise_points(piece, 0, scan, low, 2)
+    assert tf.shape == (3, 4, 4) and part.shape == (scan.valid_count,)
+    r, c = np.divmod(scan.pixel_index, 40)
+    assert np.all(part[c == 19] == 1)                           # the rim is its own part's
+    assert np.all(part[depth.ravel()[scan.pixel_index] == 1.0] == 1)
+    assert np.all(part[depth.ravel()[scan.pixel_index] == 1.5] == 2)

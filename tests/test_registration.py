@@ -24,8 +24,10 @@ from capture.registration import (
     RegistrationError,
     RegistrationSettings,
     _collect,
+    _cross_section,
     _JointTerms,
     _Problem,
+    _segment_offsets,
     _view,
     contour_residual,
     estimate_body_parts,
@@ -176,19 +178,25 @@ def test_prior_weight_per_part():
     assert np.abs(j - num).max() < 1e-5 * max(1.0, np.abs(num).max())
 
 
-def test_piecewise_reduces_residual_and_surface_error_when_arms_move():
-    # Between key poses the subject moves its arms a few degrees (shoulders about z,
-    # elbows about x), as people holding a pose do.
-    z, x = (0.0, 0.0, 1.0), (1.0, 0.0, 0.0)
-    deg = np.radians
-    arms = [None,
-            {1: (z, deg(5.0)), 2: (x, deg(-6.0)), 3: (z, deg(-4.0)), 4: (x, deg(7.0))},
-            {1: (z, deg(-4.0)), 2: (x, deg(6.0)), 3: (z, deg(5.0)), 4: (x, deg(-5.0))},
-            {1: (z, deg(4.0)), 2: (x, deg(-7.0)), 3: (z, deg(-5.0)), 4: (x, deg(6.0))}]
-    scans, truth, cam = _scans(arms)
+# Between key poses the subject moves its arms a few degrees (shoulders about z, elbows
+# about x), as people holding a pose do.
+_Z, _X = (0.0, 0.0, 1.0), (1.0, 0.0, 0.0)
+MOVED_ARMS = [None,
+              {1: (_Z, np.radians(5.0)), 2: (_X, np.radians(-6.0)), 3: (_Z, np.radians(-4.0)), 4: (_X, np.radians(7.0))},
+              {1: (_Z, np.radians(-4.0)), 2: (_X, np.radians(6.0)), 3: (_Z, np.radians(5.0)), 4: (_X, np.radians(-5.0))},
+              {1: (_Z, np.radians(4.0)), 2: (_X, np.radians(-7.0)), 3: (_Z, np.radians(-5.0)), 4: (_X, np.radians(6.0))}]
+
+
+@pytest.fixture(scope="module")
+def moved_arms_case():
+    scans, truth, cam = _scans(MOVED_ARMS)
     rigid = register_rigid(scans, initial_turn_poses(cam, 4))
     parts = body_parts()
-    pw = register_piecewise(scans, rigid, parts)
+    return scans, truth, rigid, parts, register_piecewise(scans, rigid, parts)
+
+
+def test_piecewise_reduces_residual_and_surface_error_when_arms_move(moved_arms_case):
+    scans, truth, rigid, parts, pw = moved_arms_case
 
     front = build_subject()
     scene = o3d.t.geometry.RaycastingScene()
@@ -215,6 +223,9 @@ def test_piecewise_reduces_residual_and_surface_error_when_arms_move():
     assert pw.residual < 0.6 * pw.rigid_residual
     assert e_pw.mean() < 0.6 * e_rigid.mean()
     assert np.quantile(e_pw, 0.95) < 0.5 * np.quantile(e_rigid, 0.95)
+    # In millimetres: 0.47 / 1.30 mm; 1.08 / 4.68 mm when the chest's side and back took the
+    # arm's correction (labels by the nearest bone axis instead of the nearest part surface).
+    assert e_pw.mean() < 0.0008 and np.quantile(e_pw, 0.95) < 0.0025
     # Joints stay connected: each child part's joint where its parent puts it, within 1 cm.
     g = pw.part_transforms
     for p in range(1, len(parts)):
@@ -223,6 +234,60 @@ def test_piecewise_reduces_residual_and_surface_error_when_arms_move():
         jq = g[:, q, :3, :3] @ parts.joints[p] + g[:, q, :3, 3]
         assert np.linalg.norm(jp - jq, axis=1).max() < 0.01
     assert np.allclose(g[0], np.eye(4))  # the front scan is the reference
+
+
+def _true_parts(scan, camera_to_world, subject) -> np.ndarray:
+    """(N,) the part of the subject's triangle nearest each valid point of ``scan`` placed
+    by its true camera pose: the part each point really lies on."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(subject.vertices.astype(np.float32)),
+                        o3d.core.Tensor(subject.faces.astype(np.uint32)))
+    p = scan.points("camera") @ camera_to_world[:3, :3].T + camera_to_world[:3, 3]
+    hit = scene.compute_closest_points(o3d.core.Tensor(p.astype(np.float32)))
+    return subject.face_part[hit["primitive_ids"].numpy()]
+
+
+def test_piecewise_labels_follow_the_part_surfaces(moved_arms_case):
+    """Each scan's points carry the part they lie on. Labels by the nearest bone *axis*
+    gave the arms the side and back of the chest (it is nearer the upper arm's axis than
+    the spine's): 2-14 % of the torso's points per view, 80 % right in the back view, and
+    those points moved with the arm's correction. By the nearest part *surface* (distance
+    less the part's fitted cross-section) it is under 0.1 %."""
+    scans, truth, _, parts, pw = moved_arms_case
+    arm = [1, 2, 3, 4]
+    for k, scan in enumerate(scans):
+        true = _true_parts(scan, truth[k], build_subject(MOVED_ARMS[k]))
+        lab = pw.labels[k]
+        torso_as_arm = np.mean((true == 0) & np.isin(lab, arm))
+        print(f"scan {k}: {100 * np.mean(lab == true):.1f} % right, torso labelled arm "
+              f"{100 * torso_as_arm:.2f} %, arm labelled torso {100 * np.mean(np.isin(true, arm) & (lab == 0)):.2f} %")
+        assert np.mean(lab == true) > 0.9
+        assert torso_as_arm < 0.005
+    # The front scan by the nearest axis, for comparison (the old rule).
+    p = scans[0].points("world")
+    axis = parts.bone_part[np.argmin(np.linalg.norm(_segment_offsets(p, parts.bones), axis=2), axis=1)]
+    true0 = _true_parts(scans[0], truth[0], build_subject())
+    assert np.mean((true0 == 0) & np.isin(axis, arm)) > 4 * np.mean((true0 == 0) & np.isin(pw.labels[0], arm))
+
+
+def test_part_cross_sections_fit_the_surface():
+    """A part's cross-section is the ellipsoid through its points' offsets from its bones:
+    a 16 x 8 cm elliptic torso round a vertical bone reads 16 and 8 cm; too few points give
+    radius 0; a fit that is not an ellipsoid falls back to a circle of the median radius."""
+    t = np.linspace(0, np.pi, 400)                       # the front half, as the front scan sees it
+    y = np.tile(np.linspace(0.9, 1.4, 20), 20)
+    tt = np.repeat(t[::20], 20)
+    pts = np.stack([0.16 * np.cos(tt), y, 0.08 * np.sin(tt)], axis=1)
+    body = BodyParts(names=("torso", "arm"), parents=np.array([-1, 0]), joints=np.zeros((2, 3)),
+                     bones=np.array([[[0, 0.8, 0], [0, 1.5, 0]], [[0.5, 0.8, 0], [0.5, 1.5, 0]]]),
+                     bone_part=np.array([0, 1]))
+    m = body.shapes(pts)
+    median = np.median(np.linalg.norm(pts[:, [0, 2]], axis=1))
+    assert np.diag(m[0]) ** -0.5 == pytest.approx([0.16, median, 0.08], abs=0.0015)  # along the bone: the median
+    assert np.all(m[1] == 0)                                      # no arm points: radius 0
+    ring = np.stack([0.05 * np.cos(t), np.full_like(t, 1.0), 0.05 * np.sin(t)], axis=1) + [0.5, 0, 0]
+    assert np.allclose(_cross_section(ring - [0.5, 1.0, 0], 20), np.eye(3) / 0.05 ** 2)  # flat ring: a circle
+    assert np.array_equal(body.label(np.array([[0.15, 1.2, 0.0], [0.45, 1.2, 0.0]]), m), [0, 1])
 
 
 def test_estimated_body_parts_match_the_skeleton_segmentation():
