@@ -1169,6 +1169,7 @@ _SHOULDER, _HIP, _KNEE, _ANKLE = 0.818, 0.530, 0.285, 0.039
 _UPPER_ARM, _FOREARM, _HAND = 0.186, 0.146, 0.108
 _SHOULDER_X, _HIP_X = 0.11, 0.05
 _DEPTH = 0.035
+_LIMB_DEPTH = 0.02
 
 
 def body_parts_from_joints(joints: dict) -> BodyParts:
@@ -1210,6 +1211,18 @@ def body_parts_from_joints(joints: dict) -> BodyParts:
                      bones=np.array(bones), bone_part=np.array(part))
 
 
+def _axis_through(pivot: np.ndarray, points: np.ndarray, default: np.ndarray, min_points: int) -> np.ndarray:
+    """(3,) unit direction of the line through ``pivot`` that best fits ``points`` (M, 3)
+    (the leading eigenvector of their second moment about the pivot), pointing toward
+    them; ``default`` for fewer than ``min_points`` points."""
+    if len(points) < min_points:
+        return default
+    q = points - pivot
+    w, v = np.linalg.eigh(q.T @ q)
+    d = v[:, -1]
+    return d if float(np.mean(q @ d)) > 0 else -d
+
+
 def estimate_body_parts(points_world: np.ndarray, min_arm_points: int = 50) -> BodyParts:
     """A nine-part body guessed from the front scan alone, for when no skeleton is known
     yet (registration runs before rigging). The subject stands on y = 0 facing +z, its
@@ -1247,10 +1260,20 @@ def estimate_body_parts(points_world: np.ndarray, min_arm_points: int = 50) -> B
             c = arm.mean(axis=0)
             _, _, vt = np.linalg.svd(arm - c, full_matrices=False)
             d = vt[0] if vt[0][1] < 0 else -vt[0]
+        # Each segment's own axis, through its joint: a forearm held forward (MakeHuman's
+        # A-pose) bent the one axis through both, and the upper arm's bone left its points.
+        # The front scan sees a limb's front, about _LIMB_DEPTH H before its axis.
+        axis_pts = arm - [0.0, 0.0, _LIMB_DEPTH * h]
+        d_upper = _axis_through(sh, axis_pts[np.linalg.norm(axis_pts - sh, axis=1) < _UPPER_ARM * h], d,
+                                min_arm_points)
+        elbow = sh + _UPPER_ARM * h * d_upper
+        beyond = ((axis_pts - elbow) @ d_upper > 0) & \
+            (np.linalg.norm(axis_pts - elbow, axis=1) < (_FOREARM + _HAND) * h)
+        d_fore = _axis_through(elbow, axis_pts[beyond], d_upper, min_arm_points)
         j[f"{side}UpperArm"] = sh
-        j[f"{side}LowerArm"] = sh + _UPPER_ARM * h * d
-        j[f"{side}Hand"] = j[f"{side}LowerArm"] + _FOREARM * h * d
-        j[f"{side}HandEnd"] = j[f"{side}Hand"] + _HAND * h * d
+        j[f"{side}LowerArm"] = elbow
+        j[f"{side}Hand"] = elbow + _FOREARM * h * d_fore
+        j[f"{side}HandEnd"] = j[f"{side}Hand"] + _HAND * h * d_fore
         hip = np.array([cx + sx * _HIP_X * h, _HIP * h, cz])
         j[f"{side}UpperLeg"] = hip
         j[f"{side}LowerLeg"] = np.array([hip[0], _KNEE * h, cz])

@@ -290,6 +290,32 @@ def test_part_cross_sections_fit_the_surface():
     assert np.array_equal(body.label(np.array([[0.15, 1.2, 0.0], [0.45, 1.2, 0.0]]), m), [0, 1])
 
 
+@pytest.mark.parametrize("forearm_deg", [0.0, -50.0, -70.0])
+def test_estimated_arms_follow_a_forearm_held_forward(forearm_deg):
+    """The guessed arm bones follow each segment: with the forearms turned forward at the
+    elbow (MakeHuman's A-pose holds them so), one axis through the whole arm put the
+    upper arm 33-47 degrees off and the elbow 20-27 cm in front of the arm (the bone then
+    left its points, and their labels went with it); now each segment has its own axis
+    through its joint."""
+    intr, cam = kinect_camera()
+    x = (1.0, 0.0, 0.0)
+    subject = build_subject({2: (x, np.radians(forearm_deg)), 4: (x, np.radians(forearm_deg))})
+    scan = raycast_scan(subject.vertices, subject.faces, intr, cam, SHAPE, name="front")
+    est = estimate_body_parts(scan.points("world"))
+    j = subject.joints
+
+    def angle(a, b):
+        return np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0)))
+
+    for side, base, bone in (("l", 1, 7), ("r", 3, 10)):
+        upper = angle(est.joints[base + 1] - est.joints[base], j[f"{side}_elbow"] - j[f"{side}_shoulder"])
+        fore = angle(est.bones[bone][1] - est.bones[bone][0], j[f"{side}_wrist"] - j[f"{side}_elbow"])
+        elbow = np.linalg.norm(est.joints[base + 1] - j[f"{side}_elbow"])
+        # The elbow sits an anthropometric upper-arm length down the arm (the subject's
+        # is 3.5 cm shorter), so its distance is mostly along the arm.
+        assert upper < 6.0 and fore < 10.0 and elbow < 0.06, (side, upper, fore, elbow)
+
+
 def test_estimated_body_parts_match_the_skeleton_segmentation():
     scans, _, _ = _scans()
     p = scans[0].points("world")
