@@ -36,9 +36,11 @@ into its camera. For every ordered pair (i observed, j predicted):
    iteration's gate, correspondences and RMS Eq. 1 distance are recorded.
 
 Piecewise rigid (:func:`register_piecewise`): the front scan is segmented into body parts
-(:class:`BodyParts`, nearest bone of a given skeleton; :func:`estimate_body_parts` makes
-one from the front scan alone), the labels are propagated to the other scans after the
-rigid alignment (nearest labelled point, nearest scans first), and every part of every
+(:class:`BodyParts`: the part whose surface is nearest, each part's cross-section fitted
+round the bones of a given skeleton; :func:`estimate_body_parts` guesses the skeleton
+from the front scan alone), the labels are propagated to the other scans after the rigid
+alignment (nearest labelled point, nearest scans first; where none is near, the nearest
+part surface again), and every part of every
 non-front scan gets its own rigid correction, solved jointly against the contours of the
 same part in the other scans (a part's contour only pairs with the same part's), with a
 penalty that keeps each joint where both its parent and child part put it and a weak
@@ -1230,11 +1232,14 @@ def estimate_body_parts(points_world: np.ndarray, min_arm_points: int = 50) -> B
 
     Stature H is the highest point. Joint heights and lateral offsets are standard
     anthropometric fractions of H (Drillis & Contini), centred on the torso's median x and
-    0.035 H behind its front surface's median z. Each arm's direction is the principal
-    axis of the points beside the torso (farther than 0.14 H from the centre line, between
-    0.45 H and 0.80 H high, on that side), so the elbow and wrist follow the actual arm;
-    without enough such points the
-    arm hangs straight down. Legs run straight down from the hips, feet point +z."""
+    0.035 H behind its front surface's median z. The arms follow the points beside the
+    torso (farther than 0.14 H from the centre line, between 0.45 H and 0.80 H high, on
+    that side), moved 0.02 H back (the front scan sees a limb's front): the upper arm is
+    the line through the shoulder that best fits those within an upper arm's length of
+    it, the forearm and hand the line through the elbow that fits those beyond it, so a
+    forearm held forward bends the arm at the elbow instead of tilting it all; without
+    enough such points a segment keeps the principal axis of them all, and without those
+    the arm hangs straight down. Legs run straight down from the hips, feet point +z."""
     p = np.asarray(points_world, np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or len(p) < 100:
         raise RegistrationError(f"estimate_body_parts: need (N >= 100, 3) points, got {p.shape}")
