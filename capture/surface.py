@@ -3,7 +3,11 @@
 :func:`build_mesh` takes the registered scans as :class:`ViewPoints` (world points,
 outward normals, colours with a reliability weight, the camera they were seen from):
 
-1. **Merge** all views into one oriented point cloud, thinned on a ``point_spacing``
+1. **Layers meet**: where two views saw the same surface a few millimetres apart (the
+   person bent or turned a little between key poses), each view's points move along
+   their normals to the views' mean surface, smoothly (:func:`merge_layers`): Poisson
+   knots such layers into tunnels and folds instead of averaging them.
+   **Merge** all views into one oriented point cloud, thinned on a ``point_spacing``
    voxel grid (Open3D averages points and normals per voxel). Where the subject stands
    on the floor (y = 0) nobody sees the soles: points near the floor give each foot's
    footprint and a flat sole of points at y = 0 facing down closes it (``sole``).
@@ -124,6 +128,11 @@ class SurfaceSettings:
         many times (3) it is rebuilt with the hull points found so far (one round
         leaves about a third of the webbing between the legs; each costs a coarse
         Poisson, about 1 s at full resolution).
+    merge_reach, merge_cell, merge_sigma: where two views saw the same surface, each view's
+        points move along their normals toward the others' (:func:`merge_layers`): a
+        view's point pairs with each other view's nearest point within ``merge_reach``
+        (2 cm, normals agreeing), and the shifts are smoothed on a ``merge_cell`` grid
+        (1 cm) by a Gaussian of ``merge_sigma`` cells (1.5). 0 reach: off.
     min_points: fewer merged points than this is an error.
     threads: Poisson threads (-1: all cores).
     progress: print stage progress (tqdm) on stderr.
@@ -152,6 +161,9 @@ class SurfaceSettings:
     carve_cell: float = 0.008
     carve_rounds: int = 3
     trim_fill: str = "fair"
+    merge_reach: float = 0.02
+    merge_cell: float = 0.01
+    merge_sigma: float = 1.5
     min_points: int = 1000
     threads: int = -1
     progress: bool = True
@@ -170,6 +182,12 @@ class SurfaceSettings:
             raise SurfaceError(f"surface settings: trim_quantile {self.trim_quantile} outside [0, 0.5)")
         if self.trim_fill not in ("fair", "keep", "fan"):
             raise SurfaceError(f"surface settings: trim_fill {self.trim_fill!r} is not fair, keep or fan")
+        if not (math.isfinite(self.merge_reach) and self.merge_reach >= 0):
+            raise SurfaceError(f"surface settings: merge_reach must be >= 0, got {self.merge_reach}")
+        for name in ("merge_cell", "merge_sigma"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise SurfaceError(f"surface settings: {name} must be > 0, got {v}")
         if self.poisson_scale < 1.0:
             raise SurfaceError(f"surface settings: poisson_scale {self.poisson_scale} must be >= 1")
 
@@ -185,6 +203,9 @@ class SurfaceSettings:
     def to_json(self) -> dict:
         return {k: getattr(self, k) for k in self.__dataclass_fields__}
 
+
+#: Every this many points of a view estimate its layer shifts (:func:`merge_layers`).
+MERGE_STRIDE = 4
 
 #: Pixel stride of the points that pick a view's transform for carving (:class:`FreeSpace`).
 FREE_SPACE_SAMPLE_PX = 4
@@ -607,6 +628,77 @@ def _poisson(points: np.ndarray, normals: np.ndarray, s: SurfaceSettings):
             scale)
 
 
+def merge_layers(views: list[ViewPoints], s: SurfaceSettings) -> tuple[list[ViewPoints], dict]:
+    """The views with their points moved along their normals to meet where they saw the
+    same surface, and figures of it (``merged_share``: the share of points that had a
+    partner; ``merge_shift_mm_p95``).
+
+    A person is not rigid between key poses: piecewise-rigid registration moves each limb,
+    but the torso bends and the head turns a little, so two views of the same flank can
+    lie 5-10 mm apart. Poisson does not average such layers: it knots them into tunnels
+    and folds (the parametric human's full capture had Euler characteristic -46). Here
+    each point of view i pairs with the nearest point of every other view j within
+    ``merge_reach`` whose normal agrees (cosine > 0.7); its offset along its normal to
+    that point, summed over the views it pairs with and divided by their number plus one,
+    moves it to the views' mean surface (two views meet half-way). The shifts are smoothed
+    over the view's surface (a Gaussian of ``merge_sigma`` cells on a ``merge_cell``
+    grid, points without a partner counting as no shift; every :data:`MERGE_STRIDE`-th
+    point estimates them), so a view's surface bends
+    smoothly toward the others instead of being pulled point by point (a few millimetres
+    of noise would be averaged away with it). Hand-written: Open3D and trimesh merge
+    point sets only by voxel averaging, which leaves layers a voxel apart."""
+    if s.merge_reach <= 0 or len(views) < 2:
+        return list(views), {"merged_share": 0.0, "merge_shift_mm_p95": 0.0}
+    # The shift field is smooth on the merge_cell grid, so every MERGE_STRIDE-th point
+    # (a few millimetres apart) estimates it as well as all of them, four times faster.
+    sub = [np.arange(0, len(v.points), MERGE_STRIDE) for v in views]
+    trees = [cKDTree(v.points[k]) if len(k) else None for v, k in zip(views, sub)]
+    out, paired, sampled, shifts = [], 0, 0, []
+    for i, v in enumerate(views):
+        if not len(v.points):
+            out.append(v)
+            continue
+        p, n = v.points[sub[i]], v.normals[sub[i]]
+        total = np.zeros(len(p))
+        count = np.zeros(len(p))
+        for j, w in enumerate(views):
+            if i == j or trees[j] is None:
+                continue
+            d, nn = trees[j].query(p, distance_upper_bound=s.merge_reach, workers=-1)
+            nj = sub[j][np.minimum(nn, len(sub[j]) - 1)]
+            hit = np.isfinite(d) & (np.einsum("ni,ni->n", n, w.normals[nj]) > 0.7)
+            offset = np.einsum("ni,ni->n", w.points[nj] - p, n)
+            total[hit] += offset[hit]
+            count[hit] += 1
+        shift = _smooth_on_grid(p, total / (1.0 + count), v.points, s.merge_cell, s.merge_sigma)
+        out.append(replace(v, points=v.points + shift[:, None] * v.normals))
+        paired += int(np.count_nonzero(count))
+        sampled += len(p)
+        shifts.append(np.abs(shift))
+    allshift = np.concatenate(shifts) if shifts else np.zeros(1)
+    return out, {"merged_share": round(paired / max(sampled, 1), 4),
+                 "merge_shift_mm_p95": round(1000 * float(np.quantile(allshift, 0.95)), 3)}
+
+
+def _smooth_on_grid(points: np.ndarray, values: np.ndarray, at: np.ndarray, cell: float,
+                    sigma: float) -> np.ndarray:
+    """(M,) ``values`` (N,) at ``points`` (N, 3) averaged by a Gaussian of ``sigma`` cells
+    over a ``cell`` grid (normalised convolution: the mean of the values near each
+    place) and read at the places ``at`` (M, 3) (in the points' bounding box)."""
+    lo = np.minimum(points.min(axis=0), at.min(axis=0)) - 4 * cell
+    ijk = np.floor((points - lo) / cell).astype(np.int64)
+    ijk_at = np.floor((at - lo) / cell).astype(np.int64)
+    shape = tuple(np.maximum(ijk.max(axis=0), ijk_at.max(axis=0)) + 5)
+    flat = np.ravel_multi_index(ijk.T, shape)
+    size = int(np.prod(shape))
+    num = np.bincount(flat, weights=values, minlength=size).reshape(shape)
+    den = np.bincount(flat, minlength=size).astype(np.float64).reshape(shape)
+    num = ndimage.gaussian_filter(num, sigma, mode="constant")
+    den = ndimage.gaussian_filter(den, sigma, mode="constant")
+    flat_at = np.ravel_multi_index(ijk_at.T, shape)
+    return num.ravel()[flat_at] / np.maximum(den.ravel()[flat_at], 1e-12)
+
+
 def _far_from(data: cKDTree, v: np.ndarray, distance: float) -> np.ndarray:
     """(V,) bool: the points ``v`` farther than ``distance`` from every point of ``data``."""
     d, _ = data.query(v, distance_upper_bound=distance, workers=-1)
@@ -641,8 +733,10 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
     s = settings
     if not views:
         raise SurfaceError("no views to build a surface from")
-    st = _Stages(s.progress, 6)
+    st = _Stages(s.progress, 7)
     try:
+        views, stats_m = merge_layers(views, s)
+        st.done("merge-layers")
         pts = np.concatenate([v.points for v in views])
         nrm = np.concatenate([v.normals for v in views])
         if len(pts) < s.min_points:
@@ -736,7 +830,7 @@ def build_mesh(views: list[ViewPoints], settings: SurfaceSettings = SurfaceSetti
              "trim_faired_vertices": faired, "trim_dropped_vertices": trim_dropped,
              "carved_vertices": carved, "nonmanifold_faces_removed": repaired, "hole_edges_filled": filled,
              "vertices_below_floor": int(below.sum()), "vertices": int(len(v)), "faces": int(len(f)),
-             **topo, **stats_c}
+             **stats_m, **topo, **stats_c}
     return SurfaceResult(vertices=v, faces=f, colours=rgba, normals=vn, watertight=bool(topo["watertight"]),
                          stats=stats, timings=st.t)
 
@@ -891,5 +985,6 @@ def surface_distance(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.
 
 
 __all__ = ["FreeSpace", "SurfaceError", "SurfaceResult", "SurfaceSettings", "ViewPoints", "build_mesh",
-           "cotangent_laplacian", "edge_report", "free_space_vertices", "harmonic_fill", "poisson_octree",
+           "cotangent_laplacian", "edge_report", "free_space_vertices", "harmonic_fill", "merge_layers",
+           "poisson_octree",
            "surface_distance", "view_points"]

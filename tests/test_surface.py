@@ -5,9 +5,12 @@ erosion at silhouettes, the PLY writer and the accuracy measure."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from capture.scan import Intrinsics, look_at, raycast_scan
 from capture.surface import (
@@ -18,6 +21,7 @@ from capture.surface import (
     cotangent_laplacian,
     edge_report,
     harmonic_fill,
+    merge_layers,
     surface_distance,
     view_points,
 )
@@ -209,6 +213,58 @@ def test_trimming_keeps_the_surface_closed(column):
     assert np.hypot(m.vertices[:, 0], m.vertices[:, 2]).max() < RADIUS + 0.02
 
 
+def _normal_gap(a, b, reach=0.02):
+    """Median offset (metres) along ``a``'s normals from ``a``'s points to ``b``'s nearest
+    points within ``reach`` whose normals agree, and how many pairs."""
+    d, j = cKDTree(b.points).query(a.points, distance_upper_bound=reach)
+    ok = np.isfinite(d)
+    jj = np.minimum(j, len(b.points) - 1)
+    ok &= np.einsum("ni,ni->n", a.normals, b.normals[jj]) > 0.7
+    return float(np.median(np.einsum("ni,ni->n", b.points[jj[ok]] - a.points[ok], a.normals[ok]))), int(ok.sum())
+
+
+def test_layers_of_two_views_meet_half_way(column):
+    """A view 6 mm off the others (a person who bent a little between key poses) meets
+    them where they overlap: each moves half-way, smoothly; where no other view saw the
+    surface nothing moves; and the mesh is one closed layer on their mean surface."""
+    solid, views = column
+    off = replace(views[1], points=views[1].points + 0.006 * views[1].normals)
+    bent = [views[0], off, views[2], views[3]]
+    s = SurfaceSettings(cell_size=0.006, progress=False)
+    gap0, n0 = _normal_gap(bent[0], bent[1])
+    assert gap0 == pytest.approx(0.006, abs=0.001) and n0 > 1000
+    merged, stats = merge_layers(bent, s)
+    gap1, _ = _normal_gap(merged[0], merged[1])
+    print(f"\ngap between the views where both saw the column: {1000 * gap0:.2f} -> {1000 * gap1:.2f} mm; "
+          f"{stats}")
+    assert abs(gap1) < 0.0015
+    assert 0.2 < stats["merged_share"] < 0.9 and 2.0 < stats["merge_shift_mm_p95"] < 4.5
+    # Each went about half-way: view 0 out, the offset view in, by ~3 mm where they overlap.
+    shift0 = np.einsum("ni,ni->n", merged[0].points - bent[0].points, bent[0].normals)
+    azimuth = np.degrees(np.arctan2(bent[0].points[:, 0], bent[0].points[:, 2]))
+    assert np.median(shift0[(azimuth > 50) & (azimuth < 70)]) == pytest.approx(0.003, abs=0.0012)
+    # The points facing a camera whose neighbours saw nothing there stay.
+    assert np.abs(np.median(shift0[np.abs(azimuth) < 5])) < 0.0005
+    # Merged views and without merging (reach 0): the mesh's side radius where the two
+    # views overlap is one layer between them.
+    spread = {}
+    for reach in (0.02, 0.0):
+        m = build_mesh(bent, replace(s, merge_reach=reach))
+        v = m.vertices[(m.vertices[:, 1] > 0.2) & (m.vertices[:, 1] < HEIGHT - 0.2)]
+        az = np.degrees(np.arctan2(v[:, 0], v[:, 2]))
+        r = np.hypot(v[:, 0], v[:, 2])[(az > 30) & (az < 60)]
+        print(f"merge_reach {reach}: Euler {m.stats['euler']}, radius where both saw it "
+              f"{1000 * (np.median(r) - RADIUS):+.2f} mm (p5 {1000 * (np.quantile(r, 0.05) - RADIUS):+.2f}, "
+              f"p95 {1000 * (np.quantile(r, 0.95) - RADIUS):+.2f})")
+        spread[reach] = np.quantile(r, 0.95) - np.quantile(r, 0.05)
+        if reach:
+            assert m.watertight and m.stats["euler"] == 2
+            assert np.median(r) - RADIUS == pytest.approx(0.003, abs=0.0012)
+    # One smooth layer (0.13 mm from the 5th to the 95th percentile of the radius), where
+    # Poisson of the two layers as they were makes a bumpy mix of both (3.7 mm).
+    assert spread[0.02] < 0.0005 and spread[0.02] < 0.25 * spread[0.0]
+
+
 def test_ply_is_written_atomically_with_colours(tmp_path, column_mesh):
     out = column_mesh.write_ply(tmp_path / "sub" / "MESH.ply")
     back = trimesh.load(out, process=False)
@@ -237,3 +293,7 @@ def test_bad_inputs():
         SurfaceSettings(poisson_depth=14)
     with pytest.raises(SurfaceError, match="trim_fill 'smooth' is not fair, keep or fan"):
         SurfaceSettings(trim_fill="smooth")
+    with pytest.raises(SurfaceError, match="merge_reach must be >= 0"):
+        SurfaceSettings(merge_reach=-0.01)
+    with pytest.raises(SurfaceError, match="merge_cell must be > 0"):
+        SurfaceSettings(merge_cell=0.0)
