@@ -329,7 +329,11 @@ class BodyParts:
         """(P, 3, 3) float64 each part's cross-section on these surface points, as the
         quadratic form ``M`` with ``q^T M q = 1`` for offsets ``q`` from the part's bones to
         its surface (:meth:`label`)."""
-        return self._label(np.asarray(points, np.float64).reshape(-1, 3), None, min_points)[1]
+        return self.label_and_shapes(points, min_points)[1]
+
+    def label_and_shapes(self, points: np.ndarray, min_points: int = 20) -> tuple[np.ndarray, np.ndarray]:
+        """(:meth:`label`, :meth:`shapes`) of the same points, computed once."""
+        return self._label(np.asarray(points, np.float64).reshape(-1, 3), None, min_points)
 
     def label(self, points: np.ndarray, shapes: np.ndarray | None = None, min_points: int = 20) -> np.ndarray:
         """Part index ``(N,)`` of each surface point: the part whose *surface* is nearest,
@@ -1109,8 +1113,7 @@ def register_piecewise(scans, rigid, parts: BodyParts, settings: PiecewiseSettin
     views = [_view(sc, k, s.contours) for k, sc in enumerate(scans)]
     k_n, p_n = len(views), len(parts)
     world = [transform_points(poses[k], v.points) for k, v in enumerate(views)]
-    shapes = parts.shapes(world[0])
-    lab0 = parts.label(world[0], shapes)
+    lab0, shapes = parts.label_and_shapes(world[0])
     z0 = poses[0][:3, 2]
     order = sorted(range(1, k_n), key=lambda k: -float(np.dot(poses[k][:3, 2], z0)))
     labels = propagate_labels(world, lab0, order, ps.label_max_distance, ps.label_near,

@@ -643,9 +643,9 @@ def merge_layers(views: list[ViewPoints], s: SurfaceSettings) -> tuple[list[View
     moves it to the views' mean surface (two views meet half-way). The shifts are smoothed
     over the view's surface (a Gaussian of ``merge_sigma`` cells on a ``merge_cell``
     grid, points without a partner counting as no shift; every :data:`MERGE_STRIDE`-th
-    point estimates them), so a view's surface bends
-    smoothly toward the others instead of being pulled point by point (a few millimetres
-    of noise would be averaged away with it). Hand-written: Open3D and trimesh merge
+    point estimates them), so a view's surface bends smoothly toward the others instead
+    of being pulled point by point (a few millimetres of noise would be averaged away with
+    it). Hand-written: Open3D and trimesh merge
     point sets only by voxel averaging, which leaves layers a voxel apart."""
     if s.merge_reach <= 0 or len(views) < 2:
         return list(views), {"merged_share": 0.0, "merge_shift_mm_p95": 0.0}
@@ -986,5 +986,4 @@ def surface_distance(vertices: np.ndarray, faces: np.ndarray, true_vertices: np.
 
 __all__ = ["FreeSpace", "SurfaceError", "SurfaceResult", "SurfaceSettings", "ViewPoints", "build_mesh",
            "cotangent_laplacian", "edge_report", "free_space_vertices", "harmonic_fill", "merge_layers",
-           "poisson_octree",
-           "surface_distance", "view_points"]
+           "poisson_octree", "surface_distance", "view_points"]

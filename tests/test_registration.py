@@ -282,6 +282,8 @@ def test_part_cross_sections_fit_the_surface():
                      bones=np.array([[[0, 0.8, 0], [0, 1.5, 0]], [[0.5, 0.8, 0], [0.5, 1.5, 0]]]),
                      bone_part=np.array([0, 1]))
     m = body.shapes(pts)
+    lab, m2 = body.label_and_shapes(pts)
+    assert np.array_equal(m2, m) and np.array_equal(lab, body.label(pts, m)) and np.all(lab == 0)
     median = np.median(np.linalg.norm(pts[:, [0, 2]], axis=1))
     assert np.diag(m[0]) ** -0.5 == pytest.approx([0.16, median, 0.08], abs=0.0015)  # along the bone: the median
     assert np.all(m[1] == 0)                                      # no arm points: radius 0
