@@ -57,6 +57,9 @@ def cmd_inspect(args) -> int:
                             else "a flat base colour")
               + (f"; cut out below alpha {cutoff:g}" if cutoff is not None else "")
               + ("; double-sided" if info["double_sided"] else ""))
+        maps = ", ".join(f"{name.replace('_', '-')} {w}x{h}" for name, (w, h) in info["maps"].items())
+        print(f"material: metallic {info['metallic']:g}, roughness {info['roughness']:g}"
+              + (f"; maps: {maps}" if maps else ""))
         put_together = _import_summary(info["import"])
         if put_together:
             print(f"import: {put_together}")

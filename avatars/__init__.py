@@ -2,6 +2,6 @@
 library and glTF 2.0 interchange. Depends on ``motions`` only."""
 
 from .avatar import Avatar, AvatarError
-from .mesh import MeshError, SkinnedMesh, normalize_weights
+from .mesh import MaterialMaps, MeshError, SkinnedMesh, normalize_weights
 
-__all__ = ["Avatar", "AvatarError", "MeshError", "SkinnedMesh", "normalize_weights"]
+__all__ = ["Avatar", "AvatarError", "MaterialMaps", "MeshError", "SkinnedMesh", "normalize_weights"]

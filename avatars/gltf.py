@@ -38,7 +38,7 @@ import base64
 import json
 import struct
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
 from urllib.parse import unquote
@@ -52,7 +52,15 @@ from motions.skeleton import sanitize_name
 
 from .avatar import Avatar
 from .materials import Look, combine_looks
-from .mesh import INFLUENCES, WEIGHT_SUM_TOLERANCE, SkinnedMesh, normalize_weights, vertex_normals
+from .mesh import (
+    INFLUENCES,
+    WEIGHT_SUM_TOLERANCE,
+    MaterialMaps,
+    SkinnedMesh,
+    normalize_weights,
+    vertex_normals,
+    vertex_tangents,
+)
 from .srgb import linear_to_srgb, srgb_to_linear
 
 GENERATOR = "rapid-avatar"
@@ -160,17 +168,41 @@ def _build(avatar: Avatar, clips, extensions: dict | None = None, images=()) -> 
         rgba = mesh.colors.astype(np.float64) / 255.0
         rgba[:, :3] = srgb_to_linear(rgba[:, :3])
         attrs.COLOR_0 = buf.accessor(rgba, _FLOAT, "VEC4", target=_ARRAY_BUFFER)
-    pbr = gl.PbrMetallicRoughness(baseColorFactor=list(mesh.base_color), metallicFactor=0.0,
-                                  roughnessFactor=1.0)
+    maps = mesh.maps
+    pbr = gl.PbrMetallicRoughness(baseColorFactor=list(mesh.base_color), metallicFactor=maps.metallic,
+                                  roughnessFactor=maps.roughness)
     if mesh.uv is not None:
         attrs.TEXCOORD_0 = buf.accessor(mesh.uv, _FLOAT, "VEC2", target=_ARRAY_BUFFER)
+    if maps.normal is not None:           # a normal map needs its tangent frame
+        attrs.TANGENT = buf.accessor(vertex_tangents(mesh.vertices, mesh.vertex_normals, mesh.uv, mesh.faces),
+                                     _FLOAT, "VEC4", target=_ARRAY_BUFFER)
+    written: dict[int, int] = {}
+
+    def texture(image: np.ndarray) -> int:
+        """The texture of ``image``: one image and texture per array (an occlusion map
+        packed with metalness and roughness is written once)."""
+        if id(image) not in written:
+            doc.images.append(gl.Image(bufferView=buf.view(_png_bytes(image)), mimeType="image/png"))
+            if not doc.samplers:
+                doc.samplers.append(gl.Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
+            doc.textures.append(gl.Texture(sampler=0, source=len(doc.images) - 1))
+            written[id(image)] = len(doc.textures) - 1
+        return written[id(image)]
+
     if mesh.texture is not None:
-        image_view = buf.view(_png_bytes(mesh.texture))
-        doc.images.append(gl.Image(bufferView=image_view, mimeType="image/png"))
-        doc.samplers.append(gl.Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
-        doc.textures.append(gl.Texture(sampler=0, source=0))
-        pbr.baseColorTexture = gl.TextureInfo(index=0)
+        pbr.baseColorTexture = gl.TextureInfo(index=texture(mesh.texture))
     material = gl.Material(name="skin", pbrMetallicRoughness=pbr, doubleSided=bool(mesh.double_sided))
+    if maps.normal is not None:
+        material.normalTexture = gl.NormalMaterialTexture(index=texture(maps.normal), scale=maps.normal_scale)
+    if maps.metallic_roughness is not None:
+        pbr.metallicRoughnessTexture = gl.TextureInfo(index=texture(maps.metallic_roughness))
+    if maps.occlusion is not None:
+        material.occlusionTexture = gl.OcclusionTextureInfo(index=texture(maps.occlusion),
+                                                            strength=maps.occlusion_strength)
+    if maps.emissive is not None:
+        material.emissiveTexture = gl.TextureInfo(index=texture(maps.emissive))
+    if any(maps.emissive_factor):
+        material.emissiveFactor = list(maps.emissive_factor)
     if mesh.alpha_cutoff is not None:
         material.alphaMode, material.alphaCutoff = "MASK", mesh.alpha_cutoff
     doc.materials.append(material)
@@ -218,6 +250,13 @@ def _add_animation(doc: gl.GLTF2, buf: _Buffer, skel: Skeleton, clip: Clip, k: i
         extras[EXTRAS_KEY]["contacts"] = clip.contacts.astype(int).tolist()
     doc.animations.append(gl.Animation(name=clip.name, samplers=samplers, channels=channels,
                                        extras=extras))
+
+
+def material_image_count(mesh: SkinnedMesh) -> int:
+    """How many images (and textures) :func:`to_glb_bytes` writes for ``mesh``'s
+    material: extra ``images`` (a VRM thumbnail) follow them."""
+    arrays = [mesh.texture, *mesh.maps.images.values()]
+    return len({id(a) for a in arrays if a is not None})
 
 
 def _image_array(image) -> np.ndarray:
@@ -282,6 +321,7 @@ class _Doc:
     buffers: list[bytes]
     name: str
     base: Path | None = None
+    images: dict = field(default_factory=dict)     # decoded images by index (_texture_image)
 
     def fail(self, what: str) -> GltfError:
         return GltfError(f"{self.name}: {what}")
@@ -788,10 +828,10 @@ def _appearance(d: _Doc, prims: list[dict], note: dict):
         key = prim["material"]
         if key not in keys:
             keys[key] = len(looks)
-            look, tex_coord, transform = _read_material(d, key)
+            look, tex_coord, transform = _read_material(d, key, note)
             looks.append((look, tex_coord, transform))
         look, tex_coord, transform = looks[keys[key]]
-        if look.texture is not None:
+        if look.texture is not None or look.maps.images:
             uv = prim["uv_sets"].get(tex_coord)
             if uv is not None and transform is not None:
                 uv = (uv.astype(np.float64) @ transform[:2, :2].T + transform[:2, 2]).astype(np.float32)
@@ -812,7 +852,7 @@ def _appearance(d: _Doc, prims: list[dict], note: dict):
         warnings.warn(f"{d.name}: blended transparency, or cut-outs with different cutoffs, drawn as "
                       f"one cut-out at alpha {c.alpha_cutoff:g}", GltfWarning, stacklevel=4)
     look = {"colors": c.colors, "uv": c.uv, "texture": c.texture, "base_color": c.base_color,
-            "alpha_cutoff": c.alpha_cutoff, "double_sided": c.double_sided}
+            "alpha_cutoff": c.alpha_cutoff, "double_sided": c.double_sided, "maps": c.maps}
     return verts, normals, faces, jts, wts, look
 
 
@@ -999,12 +1039,82 @@ def _uv_transform(info) -> tuple[int, np.ndarray | None]:
     return int(ext.get("texCoord", tex_coord)), t @ rot @ np.diag([sx, sy, 1.0])
 
 
-def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarray | None]:
-    """A material's base colour: its :class:`Look` (texture (H, W, C) uint8 or None, and
-    factor), and the texture-coordinate set and transform its texture reads
-    (:func:`_uv_transform`)."""
-    if mat_index is None:
-        return Look(None), 0, None
+def _image_bytes(d: _Doc, source: int, what: str) -> bytes | None:
+    """The encoded bytes of image ``source`` (a buffer view, a data URI or a file
+    beside the glTF), or None, with a warning, where an external file cannot be read."""
+    try:
+        image = d.doc.images[source]
+    except (IndexError, TypeError):
+        raise d.fail(f"{what} texture refers to a missing image") from None
+    if image.bufferView is not None:
+        data, start, _ = d.view_bytes(image.bufferView)
+        return data[start: start + d.doc.bufferViews[image.bufferView].byteLength]
+    if image.uri and image.uri.startswith("data:"):
+        return base64.b64decode(image.uri.split(",", 1)[1])
+    try:
+        if d.base is None:
+            raise OSError("no folder to read it from")
+        return (d.base / unquote(image.uri or "")).read_bytes()
+    except OSError as exc:
+        warnings.warn(f"{d.name}: external texture {image.uri!r} cannot be read "
+                      f"({getattr(exc, 'strerror', None) or exc}); the {what} is left out",
+                      GltfWarning, stacklevel=5)
+        return None
+
+
+def _texture_image(d: _Doc, info, what: str) -> np.ndarray | None:
+    """The (H, W, 3 or 4) uint8 image a texture reference ``info`` shows (WebP where
+    the file offers it), or None where its external file cannot be read. Images are
+    decoded once per file (``d.images``), so one image in two roles (occlusion packed with
+    metalness and roughness) stays one array."""
+    try:
+        texture = d.doc.textures[info.index]
+        source = texture.source
+        webp = (texture.extensions or {}).get("EXT_texture_webp")
+        if webp and webp.get("source") is not None:
+            source = webp["source"]         # WebP where the file offers it (Pillow reads it)
+    except (IndexError, TypeError):
+        raise d.fail(f"{what} texture refers to a missing texture or image") from None
+    if source in d.images:
+        return d.images[source]
+    raw = _image_bytes(d, source, what)
+    if raw is None:
+        return None
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        img = Image.open(BytesIO(raw))
+        img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
+    except (UnidentifiedImageError, OSError) as exc:
+        raise d.fail(f"{what} image {source} cannot be decoded ({exc})") from None
+    d.images[source] = np.asarray(img, np.uint8)
+    return d.images[source]
+
+
+#: The maps of a glTF material besides the base colour: MaterialMaps field, the
+#: material's attribute (or the pbrMetallicRoughness one), and what it is called.
+_MAP_FIELDS = (("normal", "normalTexture", "normal map"),
+               ("metallic_roughness", "metallicRoughnessTexture", "metallic-roughness map"),
+               ("occlusion", "occlusionTexture", "occlusion map"),
+               ("emissive", "emissiveTexture", "emissive map"))
+
+
+def _same_coordinates(a: tuple[int, np.ndarray | None], b: tuple[int, np.ndarray | None]) -> bool:
+    if a[0] != b[0] or (a[1] is None) != (b[1] is None):
+        return False
+    return a[1] is None or bool(np.allclose(a[1], b[1], atol=1e-7))
+
+
+def _read_material(d: _Doc, mat_index: int | None, note: dict | None = None
+                   ) -> tuple[Look, int, np.ndarray | None]:
+    """A material's :class:`Look` (base-colour texture (H, W, C) uint8 or None and
+    factor, alpha mode, sides, and the normal, metallic-roughness, occlusion and
+    emissive maps and factors as :class:`~avatars.mesh.MaterialMaps`), and the
+    texture-coordinate set and transform its textures read (:func:`_uv_transform`):
+    the base colour's, or the first map's where it has none. A map that reads other
+    coordinates than that is left out, with a warning (the mesh keeps one set)."""
+    if mat_index is None:                 # glTF's default material: metallic 1, roughness 1
+        return Look(None, maps=MaterialMaps(metallic=1.0, roughness=1.0)), 0, None
     try:
         mat = d.doc.materials[mat_index]
     except IndexError:
@@ -1014,45 +1124,46 @@ def _read_material(d: _Doc, mat_index: int | None) -> tuple[Look, int, np.ndarra
         raise d.fail(f"material {mat_index}: alphaMode {mode!r} is not OPAQUE, MASK or BLEND")
     cutoff = float(0.5 if mat.alphaCutoff is None else mat.alphaCutoff)
     sides = bool(mat.doubleSided)
-    pbr = mat.pbrMetallicRoughness
-    if pbr is None:
-        return Look(None, alpha_mode=mode, alpha_cutoff=cutoff, double_sided=sides), 0, None
+    pbr = mat.pbrMetallicRoughness or gl.PbrMetallicRoughness()
     factor = tuple(float(x) for x in (pbr.baseColorFactor or (1.0, 1.0, 1.0, 1.0)))
-    if pbr.baseColorTexture is None:
-        return Look(None, factor, mode, cutoff, sides), 0, None
-    tex_coord, transform = _uv_transform(pbr.baseColorTexture)
-    try:
-        texture = d.doc.textures[pbr.baseColorTexture.index]
-        source = texture.source
-        webp = (texture.extensions or {}).get("EXT_texture_webp")
-        if webp and webp.get("source") is not None:
-            source = webp["source"]         # WebP where the file offers it (Pillow reads it)
-        image = d.doc.images[source]
-    except (IndexError, TypeError):
-        raise d.fail("base-colour texture refers to a missing texture or image") from None
-    if image.bufferView is not None:
-        data, start, _ = d.view_bytes(image.bufferView)
-        raw = data[start: start + d.doc.bufferViews[image.bufferView].byteLength]
-    elif image.uri and image.uri.startswith("data:"):
-        raw = base64.b64decode(image.uri.split(",", 1)[1])
-    else:
-        try:
-            if d.base is None:
-                raise OSError("no folder to read it from")
-            raw = (d.base / unquote(image.uri or "")).read_bytes()
-        except OSError as exc:
-            warnings.warn(f"{d.name}: external texture {image.uri!r} cannot be read "
-                          f"({getattr(exc, 'strerror', None) or exc}); the base colour is left out",
-                          GltfWarning, stacklevel=4)
-            return Look(None, factor, mode, cutoff, sides), 0, None
-    from PIL import Image, UnidentifiedImageError
+    refs = [("base", pbr.baseColorTexture, "base-colour")]
+    refs += [(kind, getattr(pbr if attr == "metallicRoughnessTexture" else mat, attr), what)
+             for kind, attr, what in _MAP_FIELDS]
+    refs = [(kind, info, what) for kind, info, what in refs if info is not None and info.index is not None]
+    coords = refs and _uv_transform(refs[0][1])
+    images, dropped = {}, []
+    for kind, info, what in refs:
+        if not _same_coordinates(_uv_transform(info), coords):
+            dropped.append(what)
+            continue
+        image = _texture_image(d, info, what)
+        if image is not None:
+            images[kind] = image if kind == "base" or image.shape[2] == 3 else image[..., :3]
+    if dropped:
+        if note is not None:
+            note.setdefault("maps_dropped", []).extend(dropped)
+        warnings.warn(f"{d.name}: material {mat_index}'s {', '.join(dropped)} read other texture "
+                      f"coordinates than its {refs[0][2]} and are left out (a mesh here keeps one set)",
+                      GltfWarning, stacklevel=4)
 
-    try:
-        img = Image.open(BytesIO(raw))
-        img = img.convert("RGBA" if "A" in img.getbands() else "RGB")
-    except (UnidentifiedImageError, OSError) as exc:
-        raise d.fail(f"base-colour image {source} cannot be decoded ({exc})") from None
-    return Look(np.asarray(img, np.uint8), factor, mode, cutoff, sides), tex_coord, transform
+    def number(value, default, low=0.0, high=1.0):
+        value = default if value is None else float(value)
+        if not np.isfinite(value):
+            raise d.fail(f"material {mat_index}: a factor is {value}")
+        return float(np.clip(value, low, high))
+
+    normal_info, occlusion_info = mat.normalTexture, mat.occlusionTexture
+    emissive = tuple(number(c, 0.0) for c in (mat.emissiveFactor or (0.0, 0.0, 0.0)))
+    maps = MaterialMaps(
+        normal=images.get("normal"),
+        normal_scale=number(getattr(normal_info, "scale", None), 1.0, -1e3, 1e3),
+        metallic_roughness=images.get("metallic_roughness"),
+        metallic=number(pbr.metallicFactor, 1.0), roughness=number(pbr.roughnessFactor, 1.0),
+        occlusion=images.get("occlusion"),
+        occlusion_strength=number(getattr(occlusion_info, "strength", None), 1.0),
+        emissive=images.get("emissive"), emissive_factor=emissive)
+    tex_coord, transform = coords if refs else (0, None)
+    return Look(images.get("base"), factor, mode, cutoff, sides, maps), tex_coord, transform
 
 
 # --------------------------------------------------------------------------- animation

@@ -10,9 +10,11 @@ from . import gltf
 
 def describe(path) -> dict:
     """``{"vertices", "faces", "joints", "animations": [{"name", "duration"}],
-    "max_influences", "colors", "texture", "alpha_cutoff", "double_sided", "import"}`` of
-    a glTF/GLB file (durations in seconds; ``colors``: whether it has vertex colours,
-    ``texture``: the base-colour texture's [width, height] or None; ``alpha_cutoff``:
+    "max_influences", "colors", "texture", "maps", "metallic", "roughness", "alpha_cutoff",
+    "double_sided", "import"}`` of a glTF/GLB file (durations in seconds; ``colors``:
+    whether it has vertex colours, ``texture``: the base-colour texture's [width, height]
+    or None; ``maps``: {"normal", "metallic_roughness", "occlusion", "emissive": [width,
+    height]} of the maps it has (:class:`avatars.mesh.MaterialMaps`); ``alpha_cutoff``:
     None or the cut-out's; ``import``: what reading a third-party file changed, as in
     ``avatar.meta["import"]``), and ``"vrm"`` for a VRM file: ``version`` ("1.0" or
     "0.0"), ``name``, ``authors``, ``human_bones`` (count) and ``thumbnail`` ([width,
@@ -33,6 +35,9 @@ def describe(path) -> dict:
         "colors": avatar.mesh.colors is not None,
         "texture": None if avatar.mesh.texture is None else [avatar.mesh.texture.shape[1],
                                                              avatar.mesh.texture.shape[0]],
+        "maps": {name: [image.shape[1], image.shape[0]] for name, image in avatar.mesh.maps.images.items()},
+        "metallic": avatar.mesh.maps.metallic,
+        "roughness": avatar.mesh.maps.roughness,
         "alpha_cutoff": avatar.mesh.alpha_cutoff,
         "double_sided": avatar.mesh.double_sided,
         "import": dict(avatar.meta.get("import", {})) if isinstance(avatar.meta.get("import"), dict) else {},

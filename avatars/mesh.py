@@ -34,6 +34,58 @@ def vertex_normals(vertices, faces) -> np.ndarray:
     return acc / n[:, None]
 
 
+def vertex_tangents(vertices, normals, uv, faces) -> np.ndarray:
+    """(V, 4) float32 glTF tangents for a normal map: xyz the unit direction of
+    increasing u, orthogonal to the normal, w the handedness (+1 or -1) that makes
+    ``cross(normal, xyz) * w`` the bitangent, the direction of increasing v measured
+    upwards (glTF's v runs down; normal maps are baked with v up, as MikkTSpace has it).
+
+    As MikkTSpace builds them: each triangle's tangent and bitangent from its texture
+    gradients, normalised, summed at its corners weighted by the corner's angle, then
+    made orthogonal to the vertex normal. MikkTSpace also splits vertices whose
+    triangles disagree in handedness (mirrored charts); here a vertex takes the
+    majority's, and vertices are already split at UV seams. Triangles without a UV
+    area add nothing; a vertex with no tangent gets one orthogonal to its normal.
+    Written here: no maintained Python package wraps MikkTSpace."""
+    v = np.asarray(vertices, np.float64)
+    n = np.asarray(normals, np.float64)
+    t = np.asarray(uv, np.float64).copy()
+    t[:, 1] = 1.0 - t[:, 1]
+    faces = np.asarray(faces, np.int64)
+    p, q = v[faces], t[faces]
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    d1, d2 = q[:, 1] - q[:, 0], q[:, 2] - q[:, 0]
+    r = d1[:, 0] * d2[:, 1] - d2[:, 0] * d1[:, 1]
+    ok = np.abs(r) > 1e-20
+    r = np.where(ok, r, 1.0)
+    tan = (e1 * d2[:, 1:2] - e2 * d1[:, 1:2]) / r[:, None]
+    bit = (e2 * d1[:, 0:1] - e1 * d2[:, 0:1]) / r[:, None]
+    for a in (tan, bit):
+        length = np.linalg.norm(a, axis=1, keepdims=True)
+        a /= np.where(length > 1e-20, length, 1.0)
+        a[~ok] = 0.0
+    acc_t, acc_b = np.zeros_like(v), np.zeros_like(v)
+    for k in range(3):
+        u1, u2 = p[:, (k + 1) % 3] - p[:, k], p[:, (k + 2) % 3] - p[:, k]
+        lengths = np.linalg.norm(u1, axis=1) * np.linalg.norm(u2, axis=1)
+        cos = np.einsum("ij,ij->i", u1, u2) / np.maximum(lengths, 1e-30)
+        angle = np.arccos(np.clip(cos, -1.0, 1.0))
+        for c in range(3):
+            acc_t[:, c] += np.bincount(faces[:, k], weights=tan[:, c] * angle, minlength=len(v))
+            acc_b[:, c] += np.bincount(faces[:, k], weights=bit[:, c] * angle, minlength=len(v))
+    acc_t -= n * np.einsum("ij,ij->i", acc_t, n)[:, None]
+    length = np.linalg.norm(acc_t, axis=1)
+    lost = length < 1e-12
+    if lost.any():                         # any direction orthogonal to the normal
+        axis = np.where(np.abs(n[lost, 0:1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+        acc_t[lost] = axis - n[lost] * np.einsum("ij,ij->i", axis, n[lost])[:, None]
+        length[lost] = np.linalg.norm(acc_t[lost], axis=1)
+    out = np.empty((len(v), 4), np.float64)
+    out[:, :3] = acc_t / length[:, None]
+    out[:, 3] = np.where(np.einsum("ij,ij->i", np.cross(n, out[:, :3]), acc_b) < 0.0, -1.0, 1.0)
+    return out.astype(np.float32)
+
+
 def normalize_weights(joints, weights) -> tuple[np.ndarray, np.ndarray]:
     """Influences ready for :class:`SkinnedMesh` and glTF: weights ``(V, 4)`` rescaled to
     sum to exactly 1 in float32, sorted largest first, unused slots pointing at joint 0
@@ -62,6 +114,94 @@ def normalize_weights(joints, weights) -> tuple[np.ndarray, np.ndarray]:
     return j.astype(np.uint16), w32
 
 
+def _image(E, field: str, image, channels=(3,)) -> np.ndarray | None:
+    if image is None:
+        return None
+    image = np.asarray(image)
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] not in channels \
+            or image.shape[0] == 0 or image.shape[1] == 0:
+        want = " or ".join(str(c) for c in channels)
+        raise E(f"{field}: expected a (H, W, {want}) uint8 image, got {image.dtype} {image.shape}")
+    return frozen(image)
+
+
+def _unit(E, field: str, value, high: float = 1.0) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+            or not 0.0 <= float(value) <= high:
+        raise E(f"{field}: expected a number in [0, {high:g}], got {value!r}")
+    return float(value)
+
+
+@dataclass(frozen=True, eq=False)
+class MaterialMaps:
+    """The rest of a glTF metallic-roughness material, beyond the base colour: images
+    read through the mesh's ``uv``, as its texture is, and the factors they multiply.
+
+    normal: (H, W, 3) uint8 tangent-space normal map as glTF stores it (red +X along
+        the texture's u, green +Y toward decreasing v, blue +Z out of the surface;
+        viewers derive the tangents with MikkTSpace), or None.
+    normal_scale: how far the map tilts the normal (glTF ``normalTexture.scale``).
+    metallic_roughness: (H, W, 3) uint8, linear: green roughness, blue metalness
+        (glTF ``metallicRoughnessTexture``), or None.
+    metallic, roughness: factors in [0, 1], multiplying the map where there is one.
+        A mesh made here (a capture) is a dielectric: metallic 0, roughness 1.
+    occlusion: (H, W, 3) uint8, red: ambient occlusion, 1 unoccluded, or None;
+        occlusion_strength in [0, 1].
+    emissive: (H, W, 3) uint8 sRGB light the surface gives off, or None;
+        emissive_factor (3,) linear RGB in [0, 1] multiplying it (the colour itself
+        where there is no map).
+    """
+
+    normal: np.ndarray | None = None
+    normal_scale: float = 1.0
+    metallic_roughness: np.ndarray | None = None
+    metallic: float = 0.0
+    roughness: float = 1.0
+    occlusion: np.ndarray | None = None
+    occlusion_strength: float = 1.0
+    emissive: np.ndarray | None = None
+    emissive_factor: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    #: The image fields, in the order glTF files here store them.
+    IMAGES = ("normal", "metallic_roughness", "occlusion", "emissive")
+
+    def __post_init__(self):
+        E = MeshError
+        set_ = object.__setattr__
+        seen = {}                  # one image in two roles (packed occlusion) stays one array
+        for name in self.IMAGES:
+            given = getattr(self, name)
+            if id(given) not in seen:
+                seen[id(given)] = _image(E, f"maps.{name}", given)
+            set_(self, name, seen[id(given)])
+        if isinstance(self.normal_scale, bool) or not isinstance(self.normal_scale, (int, float, np.number)) \
+                or not np.isfinite(self.normal_scale):
+            raise E(f"maps.normal_scale: expected a finite number, got {self.normal_scale!r}")
+        set_(self, "normal_scale", float(self.normal_scale))
+        for name in ("metallic", "roughness", "occlusion_strength"):
+            set_(self, name, _unit(E, f"maps.{name}", getattr(self, name)))
+        ef = as_array(E, "maps.emissive_factor", self.emissive_factor, np.float64, (3,))
+        if ef.min() < 0 or ef.max() > 1:
+            raise E(f"maps.emissive_factor: components must lie in [0, 1], got {ef.tolist()}")
+        set_(self, "emissive_factor", tuple(float(c) for c in ef))
+
+    def __repr__(self) -> str:
+        images = [f"{name} {getattr(self, name).shape[1]}x{getattr(self, name).shape[0]}"
+                  for name in self.IMAGES if getattr(self, name) is not None]
+        return (f"MaterialMaps({', '.join(images) or 'no images'}; metallic {self.metallic:g}, "
+                f"roughness {self.roughness:g})")
+
+    @property
+    def images(self) -> dict[str, np.ndarray]:
+        """The maps there are, by field name."""
+        return {name: getattr(self, name) for name in self.IMAGES if getattr(self, name) is not None}
+
+    def without_images(self) -> MaterialMaps:
+        """The factors alone (what stays true when the texture coordinates change)."""
+        glow = self.emissive_factor if self.emissive is None else (0.0, 0.0, 0.0)
+        return MaterialMaps(metallic=self.metallic, roughness=self.roughness, emissive_factor=glow)
+
+
 @dataclass(frozen=True, eq=False)
 class SkinnedMesh:
     """A triangle mesh bound to a skeleton by linear-blend skinning.
@@ -81,6 +221,8 @@ class SkinnedMesh:
         eyelashes, lace); alpha is texture x base colour x vertex colour.
     double_sided: draw the back of each triangle too (glTF ``doubleSided``: hair cards,
         a skirt's single layer); False lets renderers cull back faces.
+    maps: the material's normal, metallic-roughness, occlusion and emissive maps and
+        factors (:class:`MaterialMaps`); its images need ``uv``.
     """
 
     vertices: np.ndarray
@@ -95,6 +237,7 @@ class SkinnedMesh:
     base_color: tuple[float, float, float, float] = (1.0, 1.0, 1.0, 1.0)
     alpha_cutoff: float | None = None
     double_sided: bool = False
+    maps: MaterialMaps = MaterialMaps()
 
     def __post_init__(self):
         E = MeshError
@@ -178,6 +321,10 @@ class SkinnedMesh:
             cutoff = float(cutoff)
         if not isinstance(self.double_sided, (bool, np.bool_)):
             raise E(f"double_sided: expected True or False, got {self.double_sided!r}")
+        if not isinstance(self.maps, MaterialMaps):
+            raise E(f"maps: expected an avatars.mesh.MaterialMaps, got {type(self.maps).__name__}")
+        if self.maps.images and uv is None:
+            raise E(f"maps: the {', '.join(self.maps.images)} map needs texture coordinates (uv)")
         set_ = object.__setattr__
         set_(self, "alpha_cutoff", cutoff)
         set_(self, "double_sided", bool(self.double_sided))

@@ -463,7 +463,8 @@ def bake_vertex_colors(mesh: SkinnedMesh, settings: BakeSettings = BakeSettings(
 
     Vertices are split where chart seams cut them (positions, normals and skinning
     copied, so the mesh deforms and shades as before). Raises :class:`TextureError`
-    when there are no vertex colours to bake or the mesh already has a texture."""
+    when there are no vertex colours to bake, or the mesh already has a texture or
+    other maps on its texture coordinates."""
     for what, m in (("mesh", mesh), ("source", source)):
         if m is not None and not isinstance(m, SkinnedMesh):
             raise TypeError(f"{what}: expected an avatars.SkinnedMesh, got {type(m).__name__}")
@@ -471,6 +472,9 @@ def bake_vertex_colors(mesh: SkinnedMesh, settings: BakeSettings = BakeSettings(
         raise TextureError("the mesh has no vertex colours to bake")
     if mesh.texture is not None:
         raise TextureError("the mesh already has a texture; baking would replace it")
+    if mesh.maps.images:
+        raise TextureError(f"the mesh's {', '.join(mesh.maps.images)} map reads its texture coordinates; "
+                           f"baking would give it new ones")
     t0 = time.perf_counter()
     copied, faces, uv, charts, utilization, pieces = uv_atlas(mesh.vertices, mesh.faces, settings)
     t1 = time.perf_counter()

@@ -379,7 +379,8 @@ def to_vrm_bytes(avatar: Avatar, meta: VrmMeta | None = None, *, tpose: bool = T
         (:class:`avatars.texture.BakeSettings`), or None to keep them as vertex colours.
         VRM applications built on Unity ignore vertex colours (their MToon and Standard
         shaders do not read them, UniVRM drops them), so a capture would show white
-        there; a mesh that already has a texture, or no colours, is written as it is.
+        there; a mesh that already has a texture (or other maps on its texture
+        coordinates), or no colours, is written as it is.
     faces: simplify the mesh to about this many triangles first
         (:func:`avatars.simplify.simplify_avatar`, after the re-posing); the texture then
         shows the colours of the full mesh, not those the simplified one keeps. VRM
@@ -408,7 +409,8 @@ def to_vrm_bytes(avatar: Avatar, meta: VrmMeta | None = None, *, tpose: bool = T
     full = avatar
     if faces is not None:
         avatar, simplified = simplify_avatar(avatar, faces)
-    if texture is not None and full.mesh.colors is not None and avatar.mesh.texture is None:
+    if texture is not None and full.mesh.colors is not None and avatar.mesh.texture is None \
+            and not avatar.mesh.maps.images:
         avatar, baked = bake_avatar(avatar, texture, source=None if avatar is full else full)
     if version == "0.0":
         avatar = facing_minus_z(avatar)
@@ -417,8 +419,8 @@ def to_vrm_bytes(avatar: Avatar, meta: VrmMeta | None = None, *, tpose: bool = T
         extension = {EXTENSION: vrm_extension(avatar, meta)}
     images = ()
     if thumbnail is not None:
-        # The thumbnail's image and texture follow the base colour's (avatars.gltf).
-        index = 1 if avatar.mesh.texture is not None else 0
+        # The thumbnail's image and texture follow the material's (avatars.gltf).
+        index = gltf.material_image_count(avatar.mesh)
         images = (thumbnail,)
         if version == "0.0":
             extension[VRM0_EXTENSION]["meta"]["texture"] = index

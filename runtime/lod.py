@@ -206,7 +206,8 @@ def _load(path: Path, like: SkinnedMesh) -> tuple[SkinnedMesh, float]:
             mesh = replace(like, vertices=z["vertices"], faces=z["faces"], joints=z["joints"],
                            weights=z["weights"], normals=z["normals"],
                            colors=z["colors"] if "colors" in z else None, uv=z["uv"] if "uv" in z else None,
-                           texture=like.texture if "uv" in z else None)
+                           texture=like.texture if "uv" in z else None,
+                           maps=like.maps if "uv" in z else like.maps.without_images())
             return mesh, float(z["error"])
     except (OSError, KeyError, ValueError) as exc:
         raise LodError(f"LOD cache file {path} is unreadable or corrupt ({exc}); delete it") from None

@@ -33,8 +33,8 @@ def test_inspect_json_is_exactly_the_documented_object(glb, capsys):
     info = json.loads(capsys.readouterr().out)
     assert info == {"vertices": 386, "faces": 768, "joints": ["joint0", "joint1", "joint2"],
                     "animations": [{"name": "bend", "duration": 1.0}], "max_influences": 2,
-                    "colors": True, "texture": [4, 64], "alpha_cutoff": None, "double_sided": False,
-                    "import": {}}
+                    "colors": True, "texture": [4, 64], "maps": {}, "metallic": 0.0, "roughness": 1.0,
+                    "alpha_cutoff": None, "double_sided": False, "import": {}}
 
 
 def test_inspect_khronos_sample(shared_data, capsys):
@@ -42,7 +42,7 @@ def test_inspect_khronos_sample(shared_data, capsys):
     captured = capsys.readouterr()
     info = json.loads(captured.out)
     assert set(info) == {"vertices", "faces", "joints", "animations", "max_influences", "colors", "texture",
-                         "alpha_cutoff", "double_sided", "import"}
+                         "maps", "metallic", "roughness", "alpha_cutoff", "double_sided", "import"}
     assert info["import"]["renormalized_weights"] == 210 and info["import"]["rebound"] is True
     assert info["texture"] == [1024, 1024] and info["colors"] is False
     assert info["vertices"] == 3273 and len(info["joints"]) == 19

@@ -201,3 +201,46 @@ def test_three_vrm_reads_our_vrm_and_poses_its_humanoid_as_we_do(person, tmp_pat
     assert overlap > 0.99 and diff.mean() < 2.0, (overlap, diff.mean())
     # The turns moved the picture: the T-pose is far from it (measured IoU 0.79).
     assert iou(rest, theirs[..., 3] > 0) < 0.9
+
+
+def test_three_js_shades_our_combined_normal_and_emissive_maps_as_the_original(tmp_path):
+    """Four strips with materials of their own, each with a tilted-block normal map
+    (scales 1, 0.5, 1.5, -1), two glowing (a map times 0.6, a plain colour): we read them
+    into one mesh with one atlas per map (the scales and factors baked into the texels,
+    tangents written for the normal map) and write them again. three.js, lighting with
+    normal and emissive maps, draws our file as it draws the original: the tangent
+    frame, its handedness, the baked scales and the atlas places all agree."""
+    import warnings
+
+    from test_gltf_maps import _blocks, _file, _normal_blocks
+    from test_gltf_parts import _strip
+
+    rng = np.random.default_rng(5)
+    parts = []
+    for k, (scale, glow, emissive) in enumerate(((1.0, (0, 0, 0), None), (0.5, (0.6, 0.6, 0.6), _blocks(120, 40)),
+                                                 (1.5, (0.3, 0.1, 0.0), None), (-1.0, (0, 0, 0), None))):
+        factor = (*rng.uniform(0.4, 1.0, 3), 1.0)
+        parts.append((dict(factor=factor, normal=_normal_blocks(120, 50 + k), scale=scale, emissive=emissive,
+                           glow=glow), None))
+    v = _strip()[0]
+    uv = np.c_[(v[:, 0] + 0.1) / 1.2, 1.0 - v[:, 1] / 1.2]     # 0.2 x 1.2 m: u to 1/6, v to 1
+    original, _ = _file(tmp_path / "original.glb", [(kw, uv) for kw, _ in parts])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", gltf.GltfWarning)
+        avatar, _ = gltf.read(original)
+    assert avatar.mesh.maps.normal is not None and avatar.mesh.maps.emissive is not None
+    copy = gltf.write(tmp_path / "copy.glb", avatar)
+    camera = front_camera(center=(0.45, 0.6, 0.0), distance=1.9, size=SIZE)
+    a = threejs.render(original, camera, light=LIGHT, maps=True)
+    b = threejs.render(copy, camera, light=LIGHT, maps=True)
+    flat = threejs.render(copy, camera, light=LIGHT)
+    overlap, diff = compare(a, a[..., 3] > 0, b, b[..., 3] > 0)
+    _, unmapped = compare(a, a[..., 3] > 0, flat, flat[..., 3] > 0)
+    # Measured: IoU 1.0, 0.35 levels mean, 1 at the 99th percentile; without the maps
+    # 64 levels mean, and 76 with the tangents' handedness flipped. The strips are mapped
+    # alike in u and v: where they are not, three.js's tangents from screen-space
+    # derivatives (the original has no tangents) are not unit length, and it shades
+    # the original's bumps flatter than the glTF tangent frame says.
+    assert (a[..., 3] > 0).mean() > 0.1 and overlap > 0.99, overlap
+    assert diff.mean() < 1.5 and np.percentile(diff, 99) <= 8, (diff.mean(), np.percentile(diff, 99))
+    assert unmapped.mean() > 10 * max(diff.mean(), 0.5), unmapped.mean()

@@ -124,17 +124,20 @@ class _Handler(http.server.SimpleHTTPRequestHandler):
 
 
 def render(path, camera, clip: str | int | None = None, time: float = 0.0, anisotropy: float | None = None,
-           trilinear: bool = False, light=None, timeout: float = 90.0) -> np.ndarray:
+           trilinear: bool = False, light=None, maps: bool = False, timeout: float = 90.0) -> np.ndarray:
     """(H, W, 4) uint8 RGBA picture of the glTF file at ``path`` drawn by three.js
     (each material's base colour, unlit) with ``camera`` (a :class:`runtime.Camera`),
     posed by animation ``clip`` (its name or index) at ``time`` seconds (None: the rest
     pose), with the textures' ``anisotropy`` (None: three.js's default, 1), sampled as
     the file says or, with ``trilinear``, trilinearly; alpha 0 where nothing was drawn.
     light: (3,) direction towards one white directional light: Lambert shading instead
-    of the bare base colour (what :func:`ours` draws with the same ``light``)."""
+    of the bare base colour (what :func:`ours` draws with the same ``light``).
+    maps: with ``light``, shade with the file's normal maps and add its emissive light."""
     query = {}
     if light is not None:
         query["light"] = ",".join(str(float(x)) for x in light)
+        if maps:
+            query["maps"] = 1
     if trilinear:
         query["trilinear"] = 1
     if anisotropy is not None:

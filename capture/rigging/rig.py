@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from avatars import Avatar, SkinnedMesh
+from avatars import Avatar, MaterialMaps, SkinnedMesh
 from motions.humanoid import CANONICAL_BONES
 
 from .orientation import UNIT_NAMES, Orientation, axis_vector, floor_faces, resolve_orientation, resolve_units
@@ -124,6 +124,7 @@ class _Input:
     source: str = "arrays"
     alpha_cutoff: float | None = None
     double_sided: bool = False
+    maps: MaterialMaps = MaterialMaps()
 
 
 def load_mesh(path) -> _Input:
@@ -159,6 +160,28 @@ def load_mesh(path) -> _Input:
     return _from_parts([_part(g) for g in geoms], path.name)
 
 
+def _trimesh_maps(material) -> MaterialMaps:
+    """The normal, metallic-roughness, occlusion and emissive maps and factors of a
+    trimesh material (glTF's PBR ones; an OBJ material has none of them: a dielectric)."""
+    if type(material).__name__ != "PBRMaterial":
+        return MaterialMaps()
+
+    def image(name):
+        im = getattr(material, name, None)
+        return None if im is None else np.asarray(im.convert("RGB"), np.uint8)
+
+    def number(name, default):
+        value = getattr(material, name, None)
+        return default if value is None else float(np.clip(value, 0.0, 1.0))
+
+    emissive = getattr(material, "emissiveFactor", None)
+    emissive = (0.0, 0.0, 0.0) if emissive is None else tuple(float(np.clip(c, 0.0, 1.0)) for c in emissive)
+    return MaterialMaps(normal=image("normalTexture"), metallic_roughness=image("metallicRoughnessTexture"),
+                        metallic=number("metallicFactor", 1.0), roughness=number("roughnessFactor", 1.0),
+                        occlusion=image("occlusionTexture"), emissive=image("emissiveTexture"),
+                        emissive_factor=emissive)
+
+
 def _part(mesh) -> dict:
     """One trimesh geometry's arrays and material (as :class:`avatars.materials.Look`)."""
     from avatars.materials import Look
@@ -183,7 +206,7 @@ def _part(mesh) -> dict:
         mode = getattr(material, "alphaMode", None) or "OPAQUE"
         cutoff = getattr(material, "alphaCutoff", None)
         out["look"] = Look(texture, factor, mode, 0.5 if cutoff is None else float(cutoff),
-                           bool(getattr(material, "doubleSided", False)))
+                           bool(getattr(material, "doubleSided", False)), _trimesh_maps(material))
         out["key"] = id(material)
     return out
 
@@ -215,7 +238,7 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
                       f"texture) were wrapped into one atlas tile", UserWarning, stacklevel=3)
     new_uv = None if c.uv is None else np.asarray(c.uv, np.float64)
     return _Input(v, f, colors=c.colors, uv=new_uv, texture=c.texture, base_color=c.base_color, source=source,
-                  alpha_cutoff=c.alpha_cutoff, double_sided=c.double_sided)
+                  alpha_cutoff=c.alpha_cutoff, double_sided=c.double_sided, maps=c.maps)
 
 
 def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
@@ -238,7 +261,8 @@ def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
 def _from_skinned(mesh: SkinnedMesh, source: str) -> _Input:
     return _Input(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int64), mesh.normals,
                   colors=mesh.colors, uv=mesh.uv, texture=mesh.texture, base_color=mesh.base_color,
-                  source=source, alpha_cutoff=mesh.alpha_cutoff, double_sided=mesh.double_sided)
+                  source=source, alpha_cutoff=mesh.alpha_cutoff, double_sided=mesh.double_sided,
+                  maps=mesh.maps)
 
 
 def _as_input(mesh, faces) -> _Input:
@@ -356,7 +380,7 @@ def _assemble(src: _Input, v, f, R, fit: SkeletonFit, jt, wt, settings, meta) ->
     normals = None if src.normals is None else np.asarray(src.normals, np.float64) @ R.T
     mesh = SkinnedMesh(v.astype(np.float32), f, jt, wt, inverse_bind, normals=normals,
                        colors=src.colors, uv=src.uv, texture=src.texture, base_color=src.base_color,
-                       alpha_cutoff=src.alpha_cutoff, double_sided=src.double_sided)
+                       alpha_cutoff=src.alpha_cutoff, double_sided=src.double_sided, maps=src.maps)
     return Avatar(mesh, skeleton, dict(meta or {}))
 
 

@@ -11,6 +11,8 @@
 //   trilinear: 1 samples every texture trilinearly, whatever the file's sampler says;
 //   light: x,y,z towards a white directional light: Lambert shading, the base colour
 //   times the cosine of the angle between normal and light (nothing else lights it);
+//   maps: 1 (with light) shades with the file's normal maps and adds its emissive
+//   colour and maps;
 //   vrm: 1 loads the file with pixiv's three-vrm (VRMLoaderPlugin; VRM 1.0 or 0.x), as
 //   VRM web apps do, reports its meta and humanoid bones, and poses its normalised humanoid by
 //   vrmPose: JSON {VRM bone name: [x, y, z, w]} (rotations of the normalised bones,
@@ -78,7 +80,15 @@ gltf.scene.traverse((node) => {
   }
   const m = node.material;
   const Material = q.has("light") ? THREE.MeshLambertMaterial : THREE.MeshBasicMaterial;
-  node.material = new Material({ map: m.map, color: m.color, vertexColors: m.vertexColors });
+  const params = { map: m.map, color: m.color, vertexColors: m.vertexColors };
+  if (q.get("maps") === "1" && q.has("light")) {
+    // The file's normal and emissive maps too (Lambert reads both; three.js derives
+    // the tangent frame from screen-space derivatives where the file has no tangents).
+    Object.assign(params, { normalMap: m.normalMap, normalScale: m.normalScale,
+                            emissiveMap: m.emissiveMap, emissive: m.emissive,
+                            emissiveIntensity: m.emissiveIntensity });
+  }
+  node.material = new Material(params);
 });
 if (q.has("clip") || q.has("clipIndex")) {
   const clip = q.has("clip") ? gltf.animations.find((c) => c.name === q.get("clip"))
