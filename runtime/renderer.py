@@ -32,6 +32,7 @@ import moderngl
 import numpy as np
 
 from avatars import SkinnedMesh
+from avatars.mesh import vertex_tangents
 from avatars.srgb import srgb_to_linear
 
 from . import lod as _lod
@@ -116,6 +117,7 @@ class _Level:
     vertex_count: int
     index_count: int
     influences: int               # 1, 2 or 4: the shader variant that skins this level
+    tangents: moderngl.Buffer | None = None   # (V, 4) f4 for a normal map, or None
 
 
 class _Batch:
@@ -136,10 +138,12 @@ class _Batch:
             self.capacity = max(64, 1 << int(math.ceil(math.log2(n))))
             self.buffer = self.scope.buffer(reserve=self.capacity * INSTANCE_FLOATS * 4, dynamic=True)
             lv = self.level
-            self.skin_vao = self.scope.vertex_array(self.skin_prog, [
-                (lv.geometry, "3f 3f", "a_position", "a_normal"),
-                (lv.attributes, "2f 4f1 4u2 4f", "a_uv", "a_color", "a_joints", "a_weights"),
-                (self.buffer, _INSTANCE_FORMAT, *_INSTANCE_ATTRS)], lv.indices)
+            content = [(lv.geometry, "3f 3f", "a_position", "a_normal"),
+                       (lv.attributes, "2f 4f1 4u2 4f", "a_uv", "a_color", "a_joints", "a_weights"),
+                       (self.buffer, _INSTANCE_FORMAT, *_INSTANCE_ATTRS)]
+            if lv.tangents is not None:
+                content.append((lv.tangents, "4f", "a_tangent"))
+            self.skin_vao = self.scope.vertex_array(self.skin_prog, content, lv.indices)
             self.shadow_vao = self.scope.vertex_array(self.shadow_prog, [
                 (self.quad, "2f", "a_corner"), (self.buffer, "16f 32x/i", "i_model")])
         self.buffer.write(np.ascontiguousarray(records, np.float32).tobytes())
@@ -226,28 +230,40 @@ class GpuMesh:
         self.shadow_center = np.array([0.5 * (lo[0] + hi[0]), 0.0, 0.5 * (lo[2] + hi[2])], np.float32)
         self.shadow_radius = np.maximum(0.5 * (hi[[0, 2]] - lo[[0, 2]]) * 1.6, 0.12).astype(np.float32)
         self.levels = [self._upload_level(m) for m in levels]
+        maps = base.maps if base.uv is not None else base.maps.without_images()
         if base.texture is not None and base.uv is not None:
-            img = base.texture
-            if img.shape[2] == 3:
-                img = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], axis=2)
             # sRGB storage: the sampler decodes to linear before filtering (correct
             # mipmaps and bilinear blends), so the shader needs no conversion
-            tex = self.scope.track(self.scope.ctx.texture((img.shape[1], img.shape[0]), 4,
-                                                          np.ascontiguousarray(img),
-                                                          internal_format=_GL_SRGB8_ALPHA8))
-            tex.build_mipmaps()
-            tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-            # Anisotropic filtering: surfaces seen at a slant (a body's flanks) keep their
-            # detail instead of taking the blurrier mip level of their steepest axis.
-            tex.anisotropy = min(16.0, float(self.scope.ctx.max_anisotropy))
-            self.texture, self.textured = tex, True
+            self.texture, self.textured = self._image(base.texture, srgb=True), True
         else:
             self.texture, self.textured = renderer._white, False
+        # glTF's normal map (linear storage) and emissive colour x map (sRGB storage).
+        self.normal_mapped = maps.normal is not None
+        self.normal_map = self._image(maps.normal, srgb=False) if self.normal_mapped else renderer._white
+        self.normal_scale = float(maps.normal_scale)
+        self.emissive = tuple(float(c) for c in maps.emissive_factor)
+        self.glows = any(self.emissive)
+        self.emissive_map = (renderer._white if maps.emissive is None
+                             else self._image(maps.emissive, srgb=True))
         self._bones = _FloatRows(self.scope, MATRIX_TEXTURE_WIDTH)
         self._palette = _FloatRows(self.scope, MATRIX_TEXTURE_WIDTH, renderable=True)
         self._anim = _FloatRows(self.scope, _ANIM_TEXTURE_WIDTH)
         self._batches: dict = {}
         self.released = False
+
+    def _image(self, img: np.ndarray, srgb: bool) -> moderngl.Texture:
+        """A mipmapped, anisotropically filtered RGBA8 texture of ``img`` (H, W, 3 or 4)."""
+        if img.shape[2] == 3:
+            img = np.concatenate([img, np.full(img.shape[:2] + (1,), 255, np.uint8)], axis=2)
+        extra = {"internal_format": _GL_SRGB8_ALPHA8} if srgb else {}
+        tex = self.scope.track(self.scope.ctx.texture((img.shape[1], img.shape[0]), 4,
+                                                      np.ascontiguousarray(img), **extra))
+        tex.build_mipmaps()
+        tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+        # Anisotropic filtering: surfaces seen at a slant (a body's flanks) keep their
+        # detail instead of taking the blurrier mip level of their steepest axis.
+        tex.anisotropy = min(16.0, float(self.scope.ctx.max_anisotropy))
+        return tex
 
     def _upload_level(self, m: SkinnedMesh) -> _Level:
         v = m.vertex_count
@@ -260,9 +276,12 @@ class GpuMesh:
         attr["joints"], attr["weights"] = m.joints, m.weights
         s = self.scope
         k = m.max_influences
+        tangents = None
+        if m.maps.normal is not None and m.uv is not None:   # each level's own, from its UVs
+            tangents = s.buffer(vertex_tangents(m.vertices, m.vertex_normals, m.uv, m.faces).tobytes())
         return _Level(s.buffer(geo.tobytes()), s.buffer(attr.tobytes()),
                       s.buffer(np.ascontiguousarray(m.faces, np.uint32).tobytes()), v, 3 * m.face_count,
-                      1 if k <= 1 else 2 if k == 2 else 4)
+                      1 if k <= 1 else 2 if k == 2 else 4, tangents)
 
     @property
     def level_count(self) -> int:
@@ -292,7 +311,8 @@ class GpuMesh:
         if b is None:
             r = self.renderer
             lv = self.levels[level]
-            b = _Batch(self.scope, lv, r._skin_program(baked, lv.influences), r._prog_shadow, r._quad)
+            prog = r._skin_program(baked, lv.influences, self.normal_mapped, self.glows)
+            b = _Batch(self.scope, lv, prog, r._prog_shadow, r._quad)
             self._batches[key] = b
         return b
 
@@ -424,18 +444,23 @@ class Renderer:
         self._setup_lighting()
         check_error(self.ctx, "creating the renderer")
 
-    def _skin_program(self, baked: bool, influences: int) -> moderngl.Program:
-        """The skinning shader variant (dynamic or baked, 1/2/4 influences), compiled once."""
-        key = (bool(baked), int(influences))
+    def _skin_program(self, baked: bool, influences: int, normal_mapped: bool = False,
+                      glows: bool = False) -> moderngl.Program:
+        """The skinning shader variant (dynamic or baked, 1/2/4 influences, with a normal
+        map, glowing), compiled once."""
+        key = (bool(baked), int(influences), bool(normal_mapped), bool(glows))
         prog = self._skin_programs.get(key)
         if prog is None:
             defines = {"INFLUENCES": key[1]}
-            if baked:
-                defines["BAKED"] = 1
+            for name, on in (("BAKED", baked), ("NORMAL_MAP", normal_mapped), ("EMISSIVE", glows)):
+                if on:
+                    defines[name] = 1
             prog = self.scope.program("skinned.vert.glsl", "lit.frag.glsl", defines)
             self._light(prog)
             _set(prog, "u_matrices", 0)
             _set(prog, "u_base_texture", 1)
+            _set(prog, "u_normal_map", 5)
+            _set(prog, "u_emissive_map", 6)
             _set(prog, "u_baked", 3)
             if self.camera is not None:
                 _set(prog, "u_view_proj", self.camera.view_proj.astype(np.float32))
@@ -593,6 +618,10 @@ class Renderer:
         self.stats.culled += int(counts[0])
         matrices.use(0)
         mesh.texture.use(1)
+        if mesh.normal_mapped:
+            mesh.normal_map.use(5)
+        if mesh.glows:
+            mesh.emissive_map.use(6)
         _set(self._prog_shadow, "u_shadow_center", tuple(mesh.shadow_center.tolist()))
         _set(self._prog_shadow, "u_shadow_radius", tuple(mesh.shadow_radius.tolist()))
         drawn = 0
@@ -608,6 +637,10 @@ class Renderer:
             _set(prog, "u_base_color", mesh.base_color)      # glTF baseColorFactor: linear
             _set(prog, "u_textured", bool(mesh.textured))
             _set(prog, "u_alpha_cutoff", mesh.alpha_cutoff)
+            if mesh.normal_mapped:
+                _set(prog, "u_normal_scale", mesh.normal_scale)
+            if mesh.glows:
+                _set(prog, "u_emissive", mesh.emissive)          # glTF emissiveFactor: linear
             if in_vertex_shader:
                 _set(prog, "u_centers", int(baked.centers_offset))
             if self.settings.shadows:

@@ -203,13 +203,10 @@ def test_three_vrm_reads_our_vrm_and_poses_its_humanoid_as_we_do(person, tmp_pat
     assert iou(rest, theirs[..., 3] > 0) < 0.9
 
 
-def test_three_js_shades_our_combined_normal_and_emissive_maps_as_the_original(tmp_path):
+def _mapped_strips(tmp_path):
     """Four strips with materials of their own, each with a tilted-block normal map
-    (scales 1, 0.5, 1.5, -1), two glowing (a map times 0.6, a plain colour): we read them
-    into one mesh with one atlas per map (the scales and factors baked into the texels,
-    tangents written for the normal map) and write them again. three.js, lighting with
-    normal and emissive maps, draws our file as it draws the original: the tangent
-    frame, its handedness, the baked scales and the atlas places all agree."""
+    (scales 1, 0.5, 1.5, -1), two glowing (a map times 0.6, a plain colour), mapped
+    alike in u and v; the file and what we read from it (one mesh, one atlas per map)."""
     import warnings
 
     from test_gltf_maps import _blocks, _file, _normal_blocks
@@ -220,20 +217,31 @@ def test_three_js_shades_our_combined_normal_and_emissive_maps_as_the_original(t
     for k, (scale, glow, emissive) in enumerate(((1.0, (0, 0, 0), None), (0.5, (0.6, 0.6, 0.6), _blocks(120, 40)),
                                                  (1.5, (0.3, 0.1, 0.0), None), (-1.0, (0, 0, 0), None))):
         factor = (*rng.uniform(0.4, 1.0, 3), 1.0)
-        parts.append((dict(factor=factor, normal=_normal_blocks(120, 50 + k), scale=scale, emissive=emissive,
-                           glow=glow), None))
+        parts.append(dict(factor=factor, normal=_normal_blocks(120, 50 + k), scale=scale, emissive=emissive,
+                          glow=glow))
     v = _strip()[0]
     uv = np.c_[(v[:, 0] + 0.1) / 1.2, 1.0 - v[:, 1] / 1.2]     # 0.2 x 1.2 m: u to 1/6, v to 1
-    original, _ = _file(tmp_path / "original.glb", [(kw, uv) for kw, _ in parts])
+    original, _ = _file(tmp_path / "original.glb", [(kw, uv) for kw in parts])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", gltf.GltfWarning)
         avatar, _ = gltf.read(original)
     assert avatar.mesh.maps.normal is not None and avatar.mesh.maps.emissive is not None
+    return original, avatar
+
+
+STRIPS = front_camera(center=(0.45, 0.6, 0.0), distance=1.9, size=SIZE)
+
+
+def test_three_js_shades_our_combined_normal_and_emissive_maps_as_the_original(tmp_path):
+    """Our copy of the four strips (the scales and factors baked into the atlases'
+    texels, tangents written for the normal map) lit with its normal and emissive maps
+    by three.js as the original is: the tangent frame, its handedness, the baked scales
+    and the atlas places all agree."""
+    original, avatar = _mapped_strips(tmp_path)
     copy = gltf.write(tmp_path / "copy.glb", avatar)
-    camera = front_camera(center=(0.45, 0.6, 0.0), distance=1.9, size=SIZE)
-    a = threejs.render(original, camera, light=LIGHT, maps=True)
-    b = threejs.render(copy, camera, light=LIGHT, maps=True)
-    flat = threejs.render(copy, camera, light=LIGHT)
+    a = threejs.render(original, STRIPS, light=LIGHT, maps=True)
+    b = threejs.render(copy, STRIPS, light=LIGHT, maps=True)
+    flat = threejs.render(copy, STRIPS, light=LIGHT)
     overlap, diff = compare(a, a[..., 3] > 0, b, b[..., 3] > 0)
     _, unmapped = compare(a, a[..., 3] > 0, flat, flat[..., 3] > 0)
     # Measured: IoU 1.0, 0.35 levels mean, 1 at the 99th percentile; without the maps
@@ -244,3 +252,33 @@ def test_three_js_shades_our_combined_normal_and_emissive_maps_as_the_original(t
     assert (a[..., 3] > 0).mean() > 0.1 and overlap > 0.99, overlap
     assert diff.mean() < 1.5 and np.percentile(diff, 99) <= 8, (diff.mean(), np.percentile(diff, 99))
     assert unmapped.mean() > 10 * max(diff.mean(), 0.5), unmapped.mean()
+
+
+def test_the_runtime_shades_normal_and_emissive_maps_as_three_js_does(tmp_path):
+    """The runtime renderer draws the strips' normal and emissive maps as three.js draws
+    our file, at rest and with the strips bent 35 degrees at their middle joint (the
+    tangents are skinned with the normals)."""
+    from avatars import MaterialMaps
+    from motions import Clip
+
+    _, avatar = _mapped_strips(tmp_path)
+    sk = avatar.skeleton
+    bend = np.array(sk.rest_rotation, np.float64)
+    half = np.radians(35.0) / 2
+    bend[1] = multiply(np.array([0.0, 0.0, np.sin(half), np.cos(half)]), bend[1])    # about +Z: the tangents turn
+    clip = Clip(sk, 30.0, np.stack([sk.rest_rotation, bend]), np.zeros((2, 3)), name="bend")
+    copy = gltf.write(tmp_path / "copy.glb", avatar, [clip])
+    plain = Avatar(replace(avatar.mesh, maps=MaterialMaps(metallic=1.0, roughness=1.0)), sk)
+    for frame, rotations in ((None, None), (1, bend)):
+        colour, drawn = ours(avatar, STRIPS, rotations=rotations, light=LIGHT)
+        unmapped, _ = ours(plain, STRIPS, rotations=rotations, light=LIGHT)
+        pose = {} if frame is None else dict(clip="bend", time=frame / clip.fps)
+        theirs = threejs.render(copy, STRIPS, light=LIGHT, maps=True, anisotropy=16, **pose)
+        overlap, diff = compare(colour, drawn, theirs, theirs[..., 3] > 0)
+        _, off = compare(unmapped, drawn, theirs, theirs[..., 3] > 0)
+        # Measured: IoU 0.995, 1.0 / 0.95 levels mean (rest / bent), 17 / 14 at the 99th
+        # percentile (the blocks' edges, sampled half a texel apart); without the maps
+        # 64 levels mean, and 19 bent with the tangents left unskinned.
+        assert drawn.mean() > 0.05 and overlap > 0.99, (frame, overlap)
+        assert diff.mean() < 2.0 and np.percentile(diff, 99) <= 24, (frame, diff.mean(), np.percentile(diff, 99))
+        assert off.mean() > 10 * max(diff.mean(), 0.5), (frame, off.mean())

@@ -2,6 +2,7 @@
 // Default: instance i's bone matrices are matrices i_anim.x * J .. + J-1 of the bone
 //   texture u_matrices (uploaded once per frame for all instances of the mesh, or
 //   resolved from baked animation by the palette pass).
+// NORMAL_MAP: the tangents are skinned too, for the fragment shader's normal map.
 // BAKED: the vertex shader itself reads the baked animation texture u_baked by the
 //   instance's i_anim = (first frame, frame count, fps, time) (see baked.glsl).
 #include "common.glsl"
@@ -15,6 +16,9 @@ in vec2 a_uv;
 in vec4 a_color;      // sRGB, normalised
 in uvec4 a_joints;
 in vec4 a_weights;
+#ifdef NORMAL_MAP
+in vec4 a_tangent;    // xyz along u, w handedness (glTF TANGENT)
+#endif
 
 in mat4 i_model;
 in vec4 i_tint;       // linear RGBA multiplier
@@ -28,6 +32,9 @@ out vec3 v_world;
 out vec3 v_normal;
 out vec2 v_uv;
 out vec4 v_color;
+#ifdef NORMAL_MAP
+out vec4 v_tangent;
+#endif
 
 #ifndef INFLUENCES
 #define INFLUENCES 4
@@ -62,6 +69,9 @@ void main() {
     vec4 world = i_model * (skin * vec4(a_position, 1.0));
     v_world = world.xyz;
     v_normal = mat3(i_model) * (mat3(skin) * a_normal);
+#ifdef NORMAL_MAP
+    v_tangent = vec4(mat3(i_model) * (mat3(skin) * a_tangent.xyz), a_tangent.w);
+#endif
     v_uv = a_uv;
     v_color = vec4(srgb_to_linear(a_color.rgb), a_color.a) * i_tint;
     gl_Position = u_view_proj * world;
