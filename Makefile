@@ -7,6 +7,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 VALIDATOR := tools/gltf-validator
 THREEJS := tools/threejs-viewer
+COMPRESS := tools/gltf-transform
 # Headless OpenGL (Mesa EGL / llvmpipe), libusb for pyusb and Open3D, OpenMP for Open3D,
 # Node.js for the Khronos glTF validator and three.js, Xvfb for the window path's test,
 # Chromium for the tests that compare three.js's pictures of our files with ours.
@@ -28,7 +29,8 @@ roundtrip: setup
 bench: setup
 	$(PY) benchmarks/bench_library.py
 
-setup: system-packages $(VENV)/.installed $(VALIDATOR)/node_modules/.installed $(THREEJS)/node_modules/.installed
+setup: system-packages $(VENV)/.installed $(VALIDATOR)/node_modules/.installed $(THREEJS)/node_modules/.installed \
+  $(COMPRESS)/node_modules/.installed
 
 system-packages:
 	@bash tools/system-packages.sh $(SYSTEM_PACKAGES)
@@ -49,8 +51,12 @@ $(THREEJS)/node_modules/.installed: $(THREEJS)/package-lock.json
 	cd $(THREEJS) && npm ci --no-audit --no-fund --loglevel=error
 	touch $@
 
+$(COMPRESS)/node_modules/.installed: $(COMPRESS)/package-lock.json
+	cd $(COMPRESS) && npm ci --no-audit --no-fund --loglevel=error
+	touch $@
+
 lint: setup
 	$(PY) -m ruff check motions avatars capture runtime avatar_cli tests benchmarks examples
 
 clean:
-	rm -rf $(VENV) $(VALIDATOR)/node_modules $(THREEJS)/node_modules demo-output roundtrip-output bench-output .pytest_cache
+	rm -rf $(VENV) $(VALIDATOR)/node_modules $(THREEJS)/node_modules $(COMPRESS)/node_modules demo-output roundtrip-output bench-output .pytest_cache

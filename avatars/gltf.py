@@ -75,9 +75,14 @@ _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 #: Extensions a file may require: quantized attributes (gltfpack's default output: integer
 #: positions dequantized through the inverse bind matrices or node transforms, normalised
 #: texture coordinates, normals and weights, all read through the accessors) and texture
-#: transforms (which gltfpack uses to dequantize texture coordinates), and WebP images.
+#: transforms (which gltfpack uses to dequantize texture coordinates), WebP images, and
+#: Draco-compressed geometry.
 _SUPPORTED_EXTENSIONS: frozenset[str] = frozenset({"KHR_mesh_quantization", "KHR_texture_transform",
-                                                   "EXT_texture_webp"})
+                                                   "EXT_texture_webp", "KHR_draco_mesh_compression"})
+#: Draco (KHR_draco_mesh_compression): each primitive's compressed triangles and
+#: attributes decoded with Google's decoder (DracoPy), then read through the primitive's
+#: accessors (their types, normalisation and counts) like any other.
+_DRACO = "KHR_draco_mesh_compression"
 
 
 class GltfError(ValueError):
@@ -322,6 +327,7 @@ class _Doc:
     name: str
     base: Path | None = None
     images: dict = field(default_factory=dict)     # decoded images by index (_texture_image)
+    decoded: dict = field(default_factory=dict)    # accessor index -> Draco-decoded values
 
     def fail(self, what: str) -> GltfError:
         return GltfError(f"{self.name}: {what}")
@@ -349,7 +355,9 @@ class _Doc:
                             f"{acc.componentType}/{acc.type}")
         dtype = np.dtype(_COMPONENT[acc.componentType]).newbyteorder("<")
         ncomp, count = _NCOMP[acc.type], acc.count
-        if acc.bufferView is None:
+        if index in self.decoded:
+            out = self.decoded[index]
+        elif acc.bufferView is None:
             out = np.zeros((count, ncomp), dtype)
         else:
             data, start, stride = self.view_bytes(acc.bufferView)
@@ -936,6 +944,8 @@ def _read_primitives(d: _Doc, gmesh: gl.Mesh, skinned: bool = True) -> list[dict
         mode = 4 if prim.mode is None else prim.mode
         if mode != 4:
             raise d.fail(f"mesh primitive {p_i} has mode {mode}; only triangles (4) are supported")
+        if _DRACO in (prim.extensions or {}):
+            _decode_draco(d, prim, p_i)
         a = prim.attributes
         if a.POSITION is None or (skinned and (a.JOINTS_0 is None or a.WEIGHTS_0 is None)):
             raise d.fail(f"mesh primitive {p_i} lacks POSITION, JOINTS_0 or WEIGHTS_0")
@@ -976,6 +986,53 @@ def _read_primitives(d: _Doc, gmesh: gl.Mesh, skinned: bool = True) -> list[dict
     if not parts:
         raise d.fail("the skinned mesh has no primitives")
     return parts
+
+
+def _decode_draco(d: _Doc, prim: gl.Primitive, p_i: int) -> None:
+    """Decode a Draco-compressed primitive (KHR_draco_mesh_compression) into
+    ``d.decoded``: its indices and each compressed attribute, by accessor, in the
+    accessor's component type (integers stay integers, for normalised accessors too),
+    so that :meth:`_Doc.accessor` reads them as it reads a buffer view."""
+    ext = prim.extensions[_DRACO]
+    if not isinstance(ext, dict) or not isinstance(ext.get("attributes"), dict) \
+            or ext.get("bufferView") is None:
+        raise d.fail(f"mesh primitive {p_i}: {_DRACO} without a bufferView and attributes")
+    if prim.targets:
+        raise d.fail(f"mesh primitive {p_i}: Draco-compressed morph targets are not supported")
+    try:
+        import DracoPy
+    except ImportError:
+        raise d.fail("the file's geometry is Draco-compressed and DracoPy is not installed "
+                     "(pip install DracoPy)") from None
+    data, start, _ = d.view_bytes(int(ext["bufferView"]))
+    raw = data[start: start + d.doc.bufferViews[int(ext["bufferView"])].byteLength]
+    try:
+        mesh = DracoPy.decode(raw)
+    except Exception as exc:    # DracoPy raises its own types for corrupt data
+        raise d.fail(f"mesh primitive {p_i}: the Draco data cannot be decoded ({exc})") from None
+    faces = getattr(mesh, "faces", None)
+    if faces is None or len(faces) == 0:
+        raise d.fail(f"mesh primitive {p_i}: the Draco data holds no triangles (a point cloud)")
+    points = len(mesh.points)
+    for name, unique_id in ext["attributes"].items():
+        index = getattr(prim.attributes, name, None)
+        if index is None:
+            continue                         # an attribute the primitive does not list
+        attribute = mesh.get_attribute_by_unique_id(int(unique_id))
+        if attribute is None:
+            raise d.fail(f"mesh primitive {p_i}: the Draco data has no attribute {unique_id} ({name})")
+        values = np.asarray(attribute["data"]).reshape(points, -1)
+        acc = d.doc.accessors[index]
+        if acc.count != points or values.shape[1] != _NCOMP.get(acc.type):
+            raise d.fail(f"mesh primitive {p_i}: Draco {name} is {values.shape}, its accessor says "
+                         f"{acc.count} x {acc.type}")
+        dtype = np.dtype(_COMPONENT[acc.componentType])
+        if np.issubdtype(dtype, np.integer) and np.issubdtype(values.dtype, np.floating):
+            raise d.fail(f"mesh primitive {p_i}: Draco {name} decodes to floats for an integer accessor")
+        d.decoded[index] = values.astype(dtype)
+    if prim.indices is not None:
+        d.decoded[prim.indices] = np.asarray(faces, np.int64).reshape(-1, 1).astype(
+            np.dtype(_COMPONENT[d.doc.accessors[prim.indices].componentType]))
 
 
 def _apply_morph_weights(d: _Doc, gmesh: gl.Mesh, prim: gl.Primitive, v: np.ndarray, n):
