@@ -10,8 +10,9 @@ THREEJS := tools/threejs-viewer
 COMPRESS := tools/gltf-transform
 # Headless OpenGL (Mesa EGL / llvmpipe), libusb for pyusb and Open3D, OpenMP for Open3D,
 # Node.js for the Khronos glTF validator and three.js, Xvfb for the window path's test,
-# Chromium for the tests that compare three.js's pictures of our files with ours.
-SYSTEM_PACKAGES := libegl1 libgl1-mesa-dri libegl-mesa0 libusb-1.0-0 libgomp1 nodejs npm xvfb chromium
+# Chromium for the tests that compare three.js's pictures of our files with ours, g++ for
+# the meshopt decoder's Python binding (it builds from source).
+SYSTEM_PACKAGES := libegl1 libgl1-mesa-dri libegl-mesa0 libusb-1.0-0 libgomp1 nodejs npm xvfb chromium g++
 PYTEST_ARGS ?=
 
 .PHONY: test demo roundtrip setup system-packages lint bench clean

@@ -76,13 +76,19 @@ _ARRAY_BUFFER, _ELEMENT_ARRAY_BUFFER = 34962, 34963
 #: positions dequantized through the inverse bind matrices or node transforms, normalised
 #: texture coordinates, normals and weights, all read through the accessors) and texture
 #: transforms (which gltfpack uses to dequantize texture coordinates), WebP images, and
-#: Draco-compressed geometry.
+#: Draco- or meshopt-compressed geometry.
 _SUPPORTED_EXTENSIONS: frozenset[str] = frozenset({"KHR_mesh_quantization", "KHR_texture_transform",
-                                                   "EXT_texture_webp", "KHR_draco_mesh_compression"})
+                                                   "EXT_texture_webp", "KHR_draco_mesh_compression",
+                                                   "EXT_meshopt_compression"})
 #: Draco (KHR_draco_mesh_compression): each primitive's compressed triangles and
 #: attributes decoded with Google's decoder (DracoPy), then read through the primitive's
 #: accessors (their types, normalisation and counts) like any other.
 _DRACO = "KHR_draco_mesh_compression"
+#: meshopt (EXT_meshopt_compression, gltfpack's -c): buffer views compressed by zeux's
+#: codecs, decoded (meshoptimizer) into the bytes the accessors then read.
+_MESHOPT = "EXT_meshopt_compression"
+_MESHOPT_FILTERS = {"OCTAHEDRAL": "decode_filter_oct", "QUATERNION": "decode_filter_quat",
+                    "EXPONENTIAL": "decode_filter_exp"}
 
 
 class GltfError(ValueError):
@@ -328,16 +334,23 @@ class _Doc:
     base: Path | None = None
     images: dict = field(default_factory=dict)     # decoded images by index (_texture_image)
     decoded: dict = field(default_factory=dict)    # accessor index -> Draco-decoded values
+    views: dict = field(default_factory=dict)      # bufferView index -> meshopt-decoded bytes
 
     def fail(self, what: str) -> GltfError:
         return GltfError(f"{self.name}: {what}")
 
     def view_bytes(self, index: int) -> tuple[bytes, int, int | None]:
+        """The bytes bufferView ``index`` lies in, where it starts in them, and its stride
+        (a meshopt-compressed view: its decoded bytes, from 0)."""
         try:
             v = self.doc.bufferViews[index]
             data = self.buffers[v.buffer]
         except (IndexError, TypeError):
             raise self.fail(f"bufferView {index} or its buffer does not exist") from None
+        if _MESHOPT in (v.extensions or {}):
+            if index not in self.views:
+                self.views[index] = _decode_meshopt(self, index, v)
+            return self.views[index], 0, v.byteStride
         start = v.byteOffset or 0
         if start + v.byteLength > len(data):
             raise self.fail(f"bufferView {index} spans bytes {start}..{start + v.byteLength} "
@@ -361,12 +374,11 @@ class _Doc:
             out = np.zeros((count, ncomp), dtype)
         else:
             data, start, stride = self.view_bytes(acc.bufferView)
+            view_end = start + self.doc.bufferViews[acc.bufferView].byteLength
             start += acc.byteOffset or 0
             elem = dtype.itemsize * ncomp
             stride = stride or elem
             need = start + stride * (count - 1) + elem if count else start
-            view_end = (self.doc.bufferViews[acc.bufferView].byteOffset or 0) + \
-                self.doc.bufferViews[acc.bufferView].byteLength
             if need > view_end:
                 raise self.fail(f"accessor {index} needs bytes up to {need} but its bufferView "
                                 f"ends at {view_end}")
@@ -445,6 +457,9 @@ def _parse(data: bytes, name: str, base: Path | None) -> _Doc:
         raise GltfError(f"{name}: malformed glTF JSON ({exc})") from None
     buffers = []
     for i, b in enumerate(doc.buffers):
+        if b.uri is None and ((b.extensions or {}).get(_MESHOPT) or {}).get("fallback"):
+            buffers.append(b"")             # meshopt's stand-in: its views are decoded from another
+            continue
         if b.uri is None:
             if bin_chunk is None:
                 raise GltfError(f"{name}: buffer {i} has no uri and there is no GLB BIN chunk")
@@ -1033,6 +1048,49 @@ def _decode_draco(d: _Doc, prim: gl.Primitive, p_i: int) -> None:
     if prim.indices is not None:
         d.decoded[prim.indices] = np.asarray(faces, np.int64).reshape(-1, 1).astype(
             np.dtype(_COMPONENT[d.doc.accessors[prim.indices].componentType]))
+
+
+def _decode_meshopt(d: _Doc, index: int, view: gl.BufferView) -> bytes:
+    """The bytes of meshopt-compressed bufferView ``index`` (EXT_meshopt_compression:
+    vertex attributes, triangles or an index sequence, then the view's filter)."""
+    ext = view.extensions[_MESHOPT]
+    try:
+        count, stride = int(ext["count"]), int(ext["byteStride"])
+        mode, kind = ext["mode"], ext.get("filter", "NONE")
+        source = d.buffers[int(ext["buffer"])]
+        start = int(ext.get("byteOffset", 0))
+        raw = source[start: start + int(ext["byteLength"])]
+    except (KeyError, TypeError, ValueError, IndexError):
+        raise d.fail(f"bufferView {index}: malformed {_MESHOPT} ({ext})") from None
+    if len(raw) < int(ext["byteLength"]):
+        raise d.fail(f"bufferView {index}: its meshopt data ends past its buffer (truncated?)")
+    if kind != "NONE" and kind not in _MESHOPT_FILTERS:
+        raise d.fail(f"bufferView {index}: meshopt filter {kind!r} is not supported")
+    try:
+        import meshoptimizer
+    except ImportError:
+        raise d.fail("the file's geometry is meshopt-compressed and meshoptimizer is not installed "
+                     "(pip install 'rapid-avatar[meshopt]')") from None
+    try:
+        if mode == "ATTRIBUTES":
+            out = meshoptimizer.decode_vertex_buffer(count, stride, raw).view(np.uint8)
+            if kind != "NONE":
+                out = getattr(meshoptimizer, _MESHOPT_FILTERS[kind])(out, count, stride)
+        elif mode in ("TRIANGLES", "INDICES"):
+            decode = meshoptimizer.decode_index_buffer if mode == "TRIANGLES" else \
+                meshoptimizer.decode_index_sequence
+            # Decoded as 4-byte indices whatever the view's size (the codec's stream is the
+            # same): the binding returns a uint32 array, and asked for 2-byte indices it
+            # packs them into its first half.
+            out = np.asarray(decode(count, 4, raw), np.uint32).astype({2: np.uint16, 4: np.uint32}[stride])
+        else:
+            raise d.fail(f"bufferView {index}: meshopt mode {mode!r} is not ATTRIBUTES, TRIANGLES or INDICES")
+    except (RuntimeError, ValueError, KeyError) as exc:
+        raise d.fail(f"bufferView {index}: the meshopt data cannot be decoded ({exc})") from None
+    data = np.ascontiguousarray(out).tobytes()
+    if len(data) != count * stride or view.byteLength > len(data):
+        raise d.fail(f"bufferView {index}: meshopt decoded {len(data)} bytes, the view has {view.byteLength}")
+    return data
 
 
 def _apply_morph_weights(d: _Doc, gmesh: gl.Mesh, prim: gl.Primitive, v: np.ndarray, n):

@@ -1,7 +1,8 @@
 """Compressed geometry as the wild has it: a character compressed with Draco by
-glTF-Transform (Google's encoder) reads as its original within the encoder's
-quantisation; meshopt-compressed files are refused by name; corrupt Draco data and a
-missing decoder each get one clear message."""
+glTF-Transform (Google's encoder), with meshopt by glTF-Transform (lossless) and by
+gltfpack (quantised, with the octahedral, quaternion and exponential filters) reads as
+its original within the encoders' quantisation; corrupt data and a missing decoder each
+get one clear message."""
 
 from __future__ import annotations
 
@@ -22,12 +23,17 @@ TOOL = Path(__file__).resolve().parent.parent / "tools" / "gltf-transform"
 
 
 def _compress(source: Path, out: Path, how: str) -> Path:
-    """``source`` compressed by glTF-Transform (tools/gltf-transform/compress.mjs)."""
+    """``source`` compressed by glTF-Transform (tools/gltf-transform/compress.mjs: "draco"
+    or "meshopt") or by gltfpack ("gltfpack": ``-cc``, quantised and filtered meshopt)."""
     node = shutil.which("node")
     if node is None or not (TOOL / "node_modules" / "@gltf-transform" / "core").exists():
         pytest.fail(f"Node.js or glTF-Transform is missing: run make test (it runs npm ci in {TOOL})")
-    done = subprocess.run([node, str(TOOL / "compress.mjs"), str(source), str(out), how],
-                          capture_output=True, text=True, timeout=120)
+    if how == "gltfpack":
+        command = [node, str(TOOL / "node_modules" / "gltfpack" / "cli.js"), "-i", str(source), "-o", str(out),
+                   "-cc"]
+    else:
+        command = [node, str(TOOL / "compress.mjs"), str(source), str(out), how]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     return out
 
@@ -36,6 +42,19 @@ def _read(path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", gltf.GltfWarning)
         return gltf.read(path)
+
+
+def _same_triangles(a, b, tolerance_mm: float) -> None:
+    """Every triangle of mesh ``b`` lies on one of ``a`` and back, corners in order (a
+    triangle may start at any corner; the winding counts): each triangle's nine corner
+    coordinates against the nearest of the other mesh's triangles in any rotation."""
+    def corners(mesh, rotations=(0,)):
+        tri = mesh.vertices[mesh.faces].astype(np.float64) * 1000.0
+        return np.concatenate([np.roll(tri, -r, axis=1).reshape(len(tri), 9) for r in rotations])
+
+    for x, y in ((a, b), (b, a)):
+        gap, _ = cKDTree(corners(y, (0, 1, 2))).query(corners(x))
+        assert gap.max() < tolerance_mm * 3, gap.max()
 
 
 @pytest.fixture(scope="module")
@@ -73,6 +92,7 @@ def test_a_draco_compressed_character_reads_as_its_original(cesium, tmp_path, gl
     assert np.abs(dense(b.mesh, np.arange(b.mesh.vertex_count)) - dense(a.mesh, k)).max() < 2e-3
     # Triangles: the same surface, the same texture, the same animation.
     assert b.mesh.face_count == a.mesh.face_count and np.array_equal(b.mesh.texture, a.mesh.texture)
+    _same_triangles(a.mesh, b.mesh, 0.1)
     assert len(clips_b) == len(clips_a) == 1
     assert np.allclose(clips_b[0].rotations, clips_a[0].rotations, atol=1e-6)
     # What we write from it is plain glTF that validates.
@@ -93,10 +113,67 @@ def test_a_draco_compressed_character_is_inspected_and_rigged(cesium, tmp_path, 
     assert gltf.read(out)[0].skeleton.names == tuple(b for b, _ in CANONICAL_BONES)
 
 
-def test_meshopt_compression_is_refused_by_name(cesium, tmp_path):
+@pytest.mark.parametrize("how", ["meshopt", "gltfpack"])
+def test_a_meshopt_compressed_character_reads_as_its_original(cesium, tmp_path, how, gltf_validator):
+    """glTF-Transform's meshopt keeps the attributes' types (lossless); gltfpack -cc
+    quantises positions, normals, texture coordinates and animation, filters them
+    (octahedral normals, quaternion rotations, exponential) and resamples the animation
+    at 30 fps."""
+    packed = _compress(cesium, tmp_path / f"{how}.glb", how)
+    doc = gl.GLTF2().load(str(packed))
+    assert "EXT_meshopt_compression" in (doc.extensionsRequired or [])
+    filters = {(v.extensions or {}).get("EXT_meshopt_compression", {}).get("filter") for v in doc.bufferViews}
+    if how == "gltfpack":
+        assert {"OCTAHEDRAL", "QUATERNION", "EXPONENTIAL"} <= filters
+    (a, clips_a), (b, clips_b) = _read(cesium), _read(packed)
+    _, k = cKDTree(np.c_[a.mesh.vertices * 1000.0, a.mesh.uv * 1000.0]).query(
+        np.c_[b.mesh.vertices * 1000.0, b.mesh.uv * 1000.0])
+    position = np.linalg.norm(b.mesh.vertices - a.mesh.vertices[k], axis=1).max() * 1000.0
+    normal = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", b.mesh.vertex_normals,
+                                                    a.mesh.vertex_normals[k]), -1, 1)))
+    # Measured: lossless 0.0002 mm; gltfpack 0.05 mm, normals 0.8 degrees (p99).
+    lossless = how == "meshopt"
+    assert position < (1e-3 if lossless else 0.1), position
+    if lossless:
+        assert np.abs(b.mesh.vertex_normals - a.mesh.vertex_normals[k]).max() < 1e-5
+    assert np.percentile(normal, 99) < 1.5, np.percentile(normal, 99)
+    assert np.abs(b.mesh.uv - a.mesh.uv[k]).max() < (1e-6 if lossless else 3e-4)
+    if lossless:
+        assert b.mesh.vertex_count == a.mesh.vertex_count and np.array_equal(b.mesh.joints, a.mesh.joints)
+        assert np.array_equal(np.sort(b.mesh.faces, axis=1), np.sort(a.mesh.faces, axis=1))
+    assert b.mesh.face_count == a.mesh.face_count
+    _same_triangles(a.mesh, b.mesh, 0.1)
+    assert np.allclose(b.skeleton.rest_global, a.skeleton.rest_global, atol=1e-6)
+    # The animation poses the skeleton alike at times that are keys of both rates.
+    from motions import forward_kinematics
+
+    for t in (1 / 3, 1.0, 1.5):
+        ra, pa = clips_a[0].sample([t])
+        rb, pb = clips_b[0].sample([t])
+        joints_a = forward_kinematics(a.skeleton, ra, pa)[..., :3, 3]
+        joints_b = forward_kinematics(b.skeleton, rb, pb)[..., :3, 3]
+        assert np.abs(joints_a - joints_b).max() < 1e-3, (t, np.abs(joints_a - joints_b).max())
+    gltf_validator(gltf.write(tmp_path / "again.glb", b, clips_b))
+
+
+def test_corrupt_meshopt_data_is_refused_with_one_message(cesium, tmp_path):
     packed = _compress(cesium, tmp_path / "meshopt.glb", "meshopt")
-    with pytest.raises(gltf.GltfError, match="EXT_meshopt_compression"):
-        gltf.read(packed)
+    doc = gl.GLTF2().load(str(packed))
+    index = doc.meshes[0].primitives[0].indices
+    ext = doc.bufferViews[doc.accessors[index].bufferView].extensions["EXT_meshopt_compression"]
+    blob = bytearray(doc.binary_blob())
+    blob[ext["byteOffset"]] = 0x00          # the index codec's header byte
+    doc.set_binary_blob(bytes(blob))
+    doc.save_binary(str(tmp_path / "corrupt.glb"))
+    with pytest.raises(gltf.GltfError, match=r"corrupt.glb: bufferView \d+: the meshopt data cannot be decoded"):
+        _read(tmp_path / "corrupt.glb")
+
+
+def test_a_missing_meshopt_decoder_is_named(cesium, tmp_path, monkeypatch):
+    packed = _compress(cesium, tmp_path / "meshopt.glb", "meshopt")
+    monkeypatch.setitem(sys.modules, "meshoptimizer", None)
+    with pytest.raises(gltf.GltfError, match=r"meshopt-compressed and meshoptimizer is not installed"):
+        _read(packed)
 
 
 def test_corrupt_draco_data_is_refused_with_one_message(cesium, tmp_path):
