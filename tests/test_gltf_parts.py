@@ -607,9 +607,9 @@ def test_a_file_needing_an_unsupported_extension_is_refused_by_name(tmp_path):
     d.doc.meshes.append(gl.Mesh(primitives=[d.primitive(v, j, w, f)]))
     d.doc.nodes.append(gl.Node(mesh=0, skin=skin))
     d.doc.scenes[0].nodes.append(len(d.doc.nodes) - 1)
-    d.doc.extensionsUsed = d.doc.extensionsRequired = ["KHR_draco_mesh_compression"]
-    path = d.save(tmp_path / "draco.glb")
-    with pytest.raises(gltf.GltfError, match=r"draco.glb: requires unsupported extensions \['KHR_draco_mesh_compression'\]"):
+    d.doc.extensionsUsed = d.doc.extensionsRequired = ["KHR_texture_basisu"]     # KTX2 textures
+    path = d.save(tmp_path / "ktx2.glb")
+    with pytest.raises(gltf.GltfError, match=r"ktx2.glb: requires unsupported extensions \['KHR_texture_basisu'\]"):
         gltf.read(path)
 
 
