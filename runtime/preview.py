@@ -13,7 +13,7 @@ from avatars import Avatar
 from .camera import Camera
 from .gl import GLContext
 from .lod import LodSettings, build_lods
-from .renderer import Renderer
+from .renderer import Renderer, RenderSettings
 from .skinning import instance_matrices, pose_bones
 
 
@@ -58,7 +58,7 @@ def _still(avatar: Avatar, centre, extent: float, depth: float, size, yaw: float
     camera = Camera(eye=tuple(eye), target=tuple(centre), fov_y=fov, near=0.05,
                     far=10.0 * distance, size=(w, h))
     bones = pose_bones(avatar.skeleton, avatar.mesh.inverse_bind, avatar.skeleton.rest_rotation[None])
-    with GLContext(w, h) as gl, Renderer(gl) as r:
+    with GLContext(w, h) as gl, Renderer(gl, RenderSettings(anisotropy=16.0)) as r:   # a still: the detail
         mesh = r.add_mesh(build_lods(avatar.mesh, LodSettings(ratios=(1.0,))))
         r.begin_frame(camera)
         r.draw(mesh, instance_matrices(np.zeros((1, 3))), bones=bones, levels=np.zeros(1, int))

@@ -60,6 +60,13 @@ class RenderSettings:
     the baked texture in the vertex shader, interpolating once per vertex influence.
     Both cost the CPU only the instance attributes; the palette is faster where
     vertices outnumber bones (always, for a character mesh).
+
+    anisotropy: the textures' anisotropic filtering (1: none, up to 16), which keeps
+    the detail of surfaces seen at a slant (a body's flanks). None: 16 on a GPU, none
+    on a software rasteriser (llvmpipe, softpipe, SwiftShader), where any anisotropy
+    takes a slow sampling path: 2x and 16x alike made a frame of a 100- or
+    1,000-character crowd 1.5-1.7 times as long on llvmpipe here (29 -> 45 ms, 39 ->
+    66 ms). Still pictures (``runtime.preview``) ask for 16.
     """
 
     ground: bool = True
@@ -77,6 +84,23 @@ class RenderSettings:
     text_size: int = 14
     text_color: tuple = (1.0, 1.0, 1.0, 1.0)
     baked_palette: bool = True
+    anisotropy: float | None = None
+
+
+#: GL_RENDERER names of software rasterisers (where anisotropic filtering is slow).
+SOFTWARE_RASTERISERS = ("llvmpipe", "softpipe", "swiftshader", "swrast")
+
+
+def texture_anisotropy(ctx: moderngl.Context, settings: RenderSettings) -> float:
+    """The anisotropy textures get (:attr:`RenderSettings.anisotropy`), within what the
+    driver offers."""
+    want = settings.anisotropy
+    if want is None:
+        name = str(ctx.info.get("GL_RENDERER", "")).lower()
+        want = 1.0 if any(s in name for s in SOFTWARE_RASTERISERS) else 16.0
+    if isinstance(want, bool) or not isinstance(want, (int, float)) or not np.isfinite(want) or want < 1:
+        raise RenderError(f"RenderSettings.anisotropy: expected None or a number >= 1, got {want!r}")
+    return float(min(float(want), max(1.0, float(ctx.max_anisotropy))))
 
 
 @dataclass
@@ -262,7 +286,7 @@ class GpuMesh:
         tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
         # Anisotropic filtering: surfaces seen at a slant (a body's flanks) keep their
         # detail instead of taking the blurrier mip level of their steepest axis.
-        tex.anisotropy = min(16.0, float(self.scope.ctx.max_anisotropy))
+        tex.anisotropy = self.renderer.anisotropy
         return tex
 
     def _upload_level(self, m: SkinnedMesh) -> _Level:
@@ -410,6 +434,8 @@ class Renderer:
         self.gl = gl
         self.ctx = gl.ctx
         self.settings = settings
+        #: The textures' anisotropic filtering (:func:`texture_anisotropy`).
+        self.anisotropy = texture_anisotropy(self.ctx, settings)
         self.scope = ResourceScope(self.ctx)
         self.released = False
         self._meshes: list[GpuMesh] = []

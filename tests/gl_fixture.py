@@ -10,7 +10,7 @@ from runtime import Camera, RenderSettings
 
 SIZE = (320, 240)
 #: Flat background, no ground or shadows: silhouettes are "depth < 1".
-PLAIN = RenderSettings(ground=False, shadows=False)
+PLAIN = RenderSettings(ground=False, shadows=False, anisotropy=16.0)
 
 
 # -- helpers ---------------------------------------------------------------------------

@@ -455,3 +455,23 @@ def test_releasing_the_context_first_is_safe():
     g.release()
     r.release()
     assert r.released and r.live_objects == 0
+
+
+def test_textures_are_filtered_anisotropically_where_it_is_cheap(gl):
+    """On a software rasteriser (llvmpipe here) textures get no anisotropic filtering
+    unless asked (it doubles as a slow sampling path there: bench_render.py), on a GPU
+    16x; asked for, they get what was asked, within the driver's maximum."""
+    from runtime.renderer import SOFTWARE_RASTERISERS, texture_anisotropy
+
+    a = tube_avatar(joints=3)
+    mesh = SkinnedMesh(a.mesh.vertices, a.mesh.faces, a.mesh.joints, a.mesh.weights, a.mesh.inverse_bind,
+                       uv=np.zeros((a.mesh.vertex_count, 2)), texture=np.full((4, 4, 3), 200, np.uint8))
+    software = any(s in gl.renderer_name.lower() for s in SOFTWARE_RASTERISERS)
+    top = float(gl.ctx.max_anisotropy)
+    with Renderer(gl, RenderSettings(ground=False)) as r:
+        assert r.add_mesh(mesh).texture.anisotropy == (1.0 if software else min(16.0, top))
+    with Renderer(gl, RenderSettings(ground=False, anisotropy=8.0)) as r:
+        assert r.add_mesh(mesh).texture.anisotropy == min(8.0, top)
+    for bad in (0.5, float("nan"), "16"):
+        with pytest.raises(RenderError, match="RenderSettings.anisotropy: expected None or a number >= 1"):
+            texture_anisotropy(gl.ctx, RenderSettings(anisotropy=bad))

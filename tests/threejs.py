@@ -58,8 +58,8 @@ def missing() -> str | None:
 
 
 #: The base colour alone: no sun, white sky and ground light, no fog.
-UNLIT = RenderSettings(ground=False, shadows=False, sun_color=(0.0, 0.0, 0.0), sky_light=(1.0, 1.0, 1.0),
-                       ground_light=(1.0, 1.0, 1.0), fog_density=0.0)
+UNLIT = RenderSettings(ground=False, shadows=False, anisotropy=16.0, sun_color=(0.0, 0.0, 0.0),
+                       sky_light=(1.0, 1.0, 1.0), ground_light=(1.0, 1.0, 1.0), fog_density=0.0)
 
 
 def lit(direction) -> RenderSettings:
