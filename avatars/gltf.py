@@ -600,6 +600,62 @@ def read_bytes(data: bytes, name: str = "<bytes>", *, rebind: bool = True):
     return _read_doc(_parse(data, name, None), rebind)
 
 
+def read_static(path) -> list[dict]:
+    """The triangles of every mesh node of a glTF file's scene, skinned or not, placed by
+    the node transforms (the file's rest, with morph targets' default weights): what
+    ``avatar rig`` reads from a mesh that is to be rigged. Each primitive is a dict:
+    ``vertices`` (V, 3) float64 in the file's units and axes, ``faces`` (F, 3)
+    counter-clockwise (mirroring nodes turned back), ``normals`` (V, 3) or None,
+    ``colors`` (V, 4) uint8 sRGB or None, ``uv`` (V, 2) with the material's texture
+    transform applied (None where its material has no texture), ``look`` (a
+    :class:`~avatars.materials.Look`) and ``key`` (the material index). Every format
+    :func:`read` reads (quantised, Draco, meshopt, WebP, texture transforms) is read."""
+    path = Path(path)
+    d = _parse(path.read_bytes(), path.name, path.parent)
+    if not d.doc.nodes:
+        raise d.fail("the file has no nodes")
+    parents = _node_parents(d)
+    world = _world_matrices(d, parents, np.stack([_local_matrix(n) for n in d.doc.nodes]))
+    roots = [i for i, q in enumerate(parents) if q < 0]
+    try:
+        scene = d.doc.scenes[d.doc.scene or 0].nodes if d.doc.scenes else roots
+    except IndexError:
+        raise d.fail(f"scene {d.doc.scene} does not exist") from None
+    shown = {int(n) for n in scene or []}
+    note: dict = {}
+    looks: dict = {}
+    parts = []
+    for i, node in enumerate(d.doc.nodes):
+        if node.mesh is None or _top(parents, i) not in shown:
+            continue
+        try:
+            gmesh = d.doc.meshes[node.mesh]
+        except IndexError:
+            raise d.fail(f"node {i} refers to mesh {node.mesh}, which does not exist") from None
+        m = world[i]
+        linear = m[:3, :3]
+        for prim in _read_primitives(d, gmesh, skinned=False):
+            key = prim["material"]
+            if key not in looks:
+                looks[key] = _read_material(d, key, note)
+            look, tex_coord, transform = looks[key]
+            uv = None
+            if look.texture is not None or look.maps.images:
+                uv = prim["uv_sets"].get(tex_coord)
+                if uv is not None and transform is not None:
+                    uv = (uv.astype(np.float64) @ transform[:2, :2].T + transform[:2, 2]).astype(np.float32)
+            faces = prim["faces"] if np.linalg.det(linear) > 0 else prim["faces"][:, ::-1]
+            normals = prim["normals"]
+            if normals is not None:
+                normals = normals @ np.linalg.inv(linear)
+                normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+            parts.append({"vertices": prim["vertices"] @ linear.T + m[:3, 3], "faces": faces,
+                          "normals": normals, "colors": prim["colors"], "uv": uv, "look": look, "key": key})
+    if not parts:
+        raise d.fail("the scene holds no mesh")
+    return parts
+
+
 def _skin_joint_list(d: _Doc, node_index: int) -> list[int]:
     node = d.doc.nodes[node_index]
     try:

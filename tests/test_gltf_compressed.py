@@ -194,3 +194,35 @@ def test_a_missing_draco_decoder_is_named(cesium, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "DracoPy", None)          # import DracoPy now fails
     with pytest.raises(gltf.GltfError, match=r"Draco-compressed and DracoPy is not installed \(pip install"):
         _read(packed)
+
+
+def test_a_static_body_packed_by_gltfpack_rigs_as_its_original(shared_data, tmp_path):
+    """The MakeHuman body as a static GLB (no rig), packed by gltfpack -cc (quantised
+    positions: 14 bits over 1.7 m, about 0.1 mm; meshopt), is read with the file's node
+    transforms (gltfpack's dequantising node) and rigs as the original does: the true
+    joints within the issue's bound, and within 5 mm of the original's own rig."""
+    import trimesh
+
+    from capture.rigging import makehuman_truth as mt
+    from capture.rigging import rig_mesh
+    from capture.rigging.rig import load_mesh
+
+    root = shared_data / "makehuman"
+    if not (root / "base.obj").is_file():
+        pytest.skip(f"MakeHuman data not found in {root}")
+    body = mt.truth_body(root=root)
+    trimesh.Trimesh(body.vertices, body.faces, process=False).export(tmp_path / "body.glb")
+    packed = _compress(tmp_path / "body.glb", tmp_path / "packed.glb", "gltfpack")
+    doc = gl.GLTF2().load(str(packed))
+    assert "KHR_mesh_quantization" in doc.extensionsRequired and "EXT_meshopt_compression" in doc.extensionsRequired
+    loaded = load_mesh(packed)
+    gap, _ = cKDTree(body.vertices).query(loaded.vertices)
+    assert gap.max() < 2e-4, gap.max()
+    ours, _ = rig_mesh(packed)
+    theirs, _ = rig_mesh(body.vertices, body.faces)
+    a = dict(zip(ours.skeleton.names, ours.skeleton.rest_positions))
+    b = dict(zip(theirs.skeleton.names, theirs.skeleton.rest_positions))
+    # Measured: 2.0 mm at most (the voxel grid follows the bounds, moved 0.1 mm).
+    assert max(np.linalg.norm(a[k] - b[k]) for k in a) < 5e-3
+    errors = [np.linalg.norm(a[k] - p) for k, p in body.joints.items()]
+    assert np.mean(errors) <= 0.015 and np.max(errors) <= 0.04

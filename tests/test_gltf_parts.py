@@ -680,3 +680,30 @@ def test_a_webp_only_texture_is_read(tmp_path):
     d.doc.extensionsUsed = d.doc.extensionsRequired = ["EXT_texture_webp"]
     avatar, _ = gltf.read(d.save(tmp_path / "webp.glb"))
     assert np.array_equal(avatar.mesh.texture, pixels)
+
+
+def test_a_static_file_is_read_with_its_node_transforms(tmp_path):
+    """read_static (what `avatar rig` reads from a file without a rig): each mesh node of
+    the scene placed by its transform, a mirrored node's triangles turned back so that
+    they still face out, a node outside the scene left out."""
+    d = _Doc()
+    v, f, _, _ = _strip()
+    attrs = gl.Attributes(POSITION=d.accessor(np.asarray(v, np.float32), 5126, "VEC3"))
+    d.doc.meshes.append(gl.Mesh(primitives=[gl.Primitive(attributes=attrs, indices=d.accessor(
+        np.asarray(f, np.uint32).ravel(), 5125, "SCALAR"))]))
+    d.doc.nodes += [gl.Node(mesh=0, translation=[1.0, 0.0, 0.0]), gl.Node(mesh=0, scale=[-1.0, 2.0, 1.0]),
+                    gl.Node(mesh=0, translation=[9.0, 9.0, 9.0])]
+    d.doc.scenes[0].nodes = [0, 1]
+    parts = gltf.read_static(d.save(tmp_path / "static.glb"))
+    assert len(parts) == 2
+    assert np.allclose(parts[0]["vertices"], v + [1.0, 0.0, 0.0])
+    assert np.allclose(parts[1]["vertices"], v * [-1.0, 2.0, 1.0])
+
+    def facing(part):
+        t = part["vertices"][part["faces"]]
+        return np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])[:, 2]
+
+    assert np.all(facing(parts[0]) > 0) and np.all(facing(parts[1]) > 0)     # both still face +Z
+    with pytest.raises(gltf.GltfError, match="static.glb: the scene holds no mesh"):
+        d.doc.scenes[0].nodes = []
+        gltf.read_static(d.save(tmp_path / "static.glb"))

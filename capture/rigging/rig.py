@@ -129,7 +129,8 @@ class _Input:
 
 def load_mesh(path) -> _Input:
     """Read a triangle mesh (.obj, .ply, .stl, .off; .glb/.gltf rigged or not). A rigged
-    glTF is read with :func:`avatars.gltf.read` and only its rest-pose mesh is kept."""
+    glTF is read with :func:`avatars.gltf.read` and only its rest-pose mesh is kept; an
+    unrigged one with :func:`avatars.gltf.read_static` (every mesh node, placed)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such mesh file")
@@ -139,15 +140,15 @@ def load_mesh(path) -> _Input:
 
         from avatars import gltf
 
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", gltf.GltfWarning)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", gltf.GltfWarning)
+            try:
                 avatar, _ = gltf.read(path)
-        except gltf.GltfError as exc:
-            if "no skinned mesh" not in str(exc):
-                raise
-        else:
-            return _from_skinned(avatar.mesh, path.name)
+            except gltf.GltfError as exc:
+                if "no skinned mesh" not in str(exc):
+                    raise
+                return _from_parts(gltf.read_static(path), path.name)   # a mesh without a rig
+        return _from_skinned(avatar.mesh, path.name)
     import trimesh
 
     try:
@@ -224,6 +225,9 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
             else np.concatenate([fill(n) if p[key] is None else p[key] for p, n in zip(parts, sizes)]))
     colors = pick("colors", lambda n: np.full((n, 4), 255, np.uint8))
     uv = pick("uv", lambda n: np.zeros((n, 2)))
+    normals = None                        # the file's own, where every part has them
+    if all(p.get("normals") is not None for p in parts):
+        normals = np.concatenate([p["normals"] for p in parts])
     looks, index = [], {}
     for p in parts:
         if p["key"] not in index:
@@ -237,8 +241,8 @@ def _from_parts(parts: list[dict], source: str) -> _Input:
         warnings.warn(f"{source}: {c.wrapped} texture coordinates outside [0, 1] (a tiling "
                       f"texture) were wrapped into one atlas tile", UserWarning, stacklevel=3)
     new_uv = None if c.uv is None else np.asarray(c.uv, np.float64)
-    return _Input(v, f, colors=c.colors, uv=new_uv, texture=c.texture, base_color=c.base_color, source=source,
-                  alpha_cutoff=c.alpha_cutoff, double_sided=c.double_sided, maps=c.maps)
+    return _Input(v, f, normals, colors=c.colors, uv=new_uv, texture=c.texture, base_color=c.base_color,
+                  source=source, alpha_cutoff=c.alpha_cutoff, double_sided=c.double_sided, maps=c.maps)
 
 
 def _without_floor(src: _Input, up: str, top: float) -> tuple[_Input, int]:
