@@ -163,9 +163,18 @@ def cmd_library_add(args) -> int:
     return 0
 
 
+def _compression(args) -> str | None:
+    """``--compress`` (None unless asked); refused for a .vrm before any work is done."""
+    compress = getattr(args, "compress", None)
+    if compress is not None and _is_vrm(args.out):
+        raise ValueError("--compress: VRM applications do not read compressed geometry; write a .glb")
+    return compress
+
+
 def cmd_library_export(args) -> int:
     from avatars import gltf
 
+    compress = _compression(args)
     lib = _library(args)
     capture = lib.capture(args.subject, args.capture) if args.capture else lib.latest(args.subject)
     avatar, clips = lib.load_animated(capture)
@@ -174,7 +183,7 @@ def cmd_library_export(args) -> int:
                          args.faces, args.vrm_version)
         print(f"wrote {out} from {capture.subject_id}/{capture.id}")
         return 0
-    out = gltf.write(args.out, _for_glb(avatar, args.texture, args.faces), clips)
+    out = gltf.write(args.out, _for_glb(avatar, args.texture, args.faces), clips, compress=compress)
     names = f" with {len(clips)} animations ({', '.join(c.name for c in clips)})" if clips else ""
     print(f"wrote {out} from {capture.subject_id}/{capture.id}{names}")
     return 0
@@ -437,6 +446,7 @@ def cmd_rig(args) -> int:
     voxels = base.voxels if args.voxel is None else replace(base.voxels, voxel_size=args.voxel)
     settings = replace(base, up=args.up, front=args.front, units=args.units,
                        weights=replace(base.weights, method=args.weights), voxels=voxels)
+    compress = _compression(args)
 
     def progress(stage, seconds):
         print(f"  {stage:<10} {seconds:7.2f} s", file=sys.stderr)
@@ -454,7 +464,7 @@ def cmd_rig(args) -> int:
         _write_vrm(args.out, avatar, Path(args.mesh).stem, args.author, args.texture, args.faces,
                    args.vrm_version)
     else:
-        gltf.write(args.out, _for_glb(avatar, args.texture, args.faces), clips)
+        gltf.write(args.out, _for_glb(avatar, args.texture, args.faces), clips, compress=compress)
     if args.report:
         out = report.to_json() if motion is None else {**report.to_json(), "motions": motion}
         Path(args.report).write_text(json.dumps(out, indent=2, default=str))
@@ -542,6 +552,10 @@ def with_texture(parser):
                              f"favour tens of thousands; a capture has hundreds of thousands); with "
                              f"--texture (or a .vrm) the texture shows the full mesh's colours; default "
                              f"{VRM_FACES} for .vrm, none for .glb; 0: none")
+    parser.add_argument("--compress", choices=("meshopt",), default=None,
+                        help="compress a .glb's geometry losslessly with meshopt (EXT_meshopt_compression: "
+                             "about 2.6x smaller; three.js, Babylon.js, Godot and glTFast read it); "
+                             "not for .vrm, which VRM applications would not open")
 
 
 def with_mesh_frame(parser, what: str = ""):

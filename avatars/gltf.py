@@ -277,23 +277,115 @@ def _image_array(image) -> np.ndarray:
     return a
 
 
-def to_glb_bytes(avatar: Avatar, clips=(), *, extensions: dict | None = None, images=()) -> bytes:
+#: What :func:`write` can compress the geometry with: None, or "meshopt"
+#: (EXT_meshopt_compression, lossless: :func:`_compress_meshopt`).
+COMPRESSIONS = (None, "meshopt")
+
+
+def _compress_meshopt(doc: gl.GLTF2, blob: bytes) -> bytes:
+    """Compress the triangles and every accessor's data (vertex attributes, inverse bind
+    matrices, animation) with zeux's codecs (EXT_meshopt_compression, vertex codec
+    version 0 and index codec version 1, no filters, the vertex order kept): lossless,
+    every accessor reads back bit for bit, a triangle perhaps from another corner. The
+    compressed views move to a fallback buffer of no bytes (buffer 1), as the extension
+    has it; images stay as they are. Returns the new buffer 0; ``doc`` is changed in
+    place."""
+    try:
+        import meshoptimizer
+    except ImportError:
+        raise GltfError("writing meshopt-compressed files needs meshoptimizer "
+                        "(pip install 'rapid-avatar[meshopt]')") from None
+    meshoptimizer.encode_vertex_version(0)     # EXT_meshopt_compression reads version 0
+    meshoptimizer.encode_index_version(1)
+    triangles = {doc.accessors[prim.indices].bufferView: doc.accessors[prim.indices]
+                 for gmesh in doc.meshes for prim in gmesh.primitives if prim.indices is not None}
+    # Every other accessor's view (vertex attributes, inverse bind matrices, animation
+    # times and values) as a stream of elements: strides here are 4..64 bytes.
+    attributes = {acc.bufferView: acc for acc in doc.accessors
+                  if acc.bufferView is not None and acc.bufferView not in triangles}
+    out, fallback = bytearray(), 0
+    for index, view in enumerate(doc.bufferViews):
+        data = blob[view.byteOffset or 0: (view.byteOffset or 0) + view.byteLength]
+        out += b"\0" * ((-len(out)) % 4)
+        acc = attributes.get(index) or triangles.get(index)
+        if acc is None or acc.count == 0:
+            view.byteOffset = len(out)
+            out += data
+            continue
+        stride = view.byteLength // acc.count
+        if index in attributes and (stride % 4 or stride > 256 or stride * acc.count != view.byteLength):
+            view.byteOffset = len(out)       # not a stream the vertex codec takes: as it is
+            out += data
+            continue
+        if index in attributes:
+            rows = np.frombuffer(data, np.uint8).reshape(acc.count, stride)
+            encoded = meshoptimizer.encode_vertex_buffer(rows, acc.count, stride)
+            ext = {"mode": "ATTRIBUTES", "byteStride": stride, "count": acc.count}
+            view.byteStride = stride
+        else:
+            indices = np.frombuffer(data, np.dtype(_COMPONENT[acc.componentType]).newbyteorder("<"))
+            encoded = meshoptimizer.encode_index_buffer(indices.astype(np.uint32), len(indices),
+                                                        int(indices.max()) + 1)
+            ext = {"mode": "TRIANGLES", "byteStride": indices.itemsize, "count": len(indices)}
+        view.extensions = {**(view.extensions or {}), _MESHOPT: {"buffer": 0, "byteOffset": len(out),
+                                                                  "byteLength": len(encoded), **ext}}
+        out += encoded
+        view.buffer, view.byteOffset = 1, fallback
+        fallback += view.byteLength + (-view.byteLength) % 4
+    doc.buffers.append(gl.Buffer(byteLength=fallback, extensions={_MESHOPT: {"fallback": True}}))
+    doc.extensionsUsed = sorted({*(doc.extensionsUsed or []), _MESHOPT})
+    doc.extensionsRequired = sorted({*(doc.extensionsRequired or []), _MESHOPT})
+    out += b"\0" * ((-len(out)) % 4)
+    doc.buffers[0].byteLength = len(out)
+    return bytes(out)
+
+
+def _document(avatar: Avatar, clips, extensions, images, compress) -> tuple[gl.GLTF2, bytes]:
+    if compress not in COMPRESSIONS:
+        raise GltfError(f"compress: expected one of {COMPRESSIONS}, got {compress!r}")
+    doc, blob = _build(avatar, tuple(clips), extensions, tuple(images))
+    if compress == "meshopt":
+        blob = _compress_meshopt(doc, blob)
+    return doc, blob
+
+
+def to_glb_bytes(avatar: Avatar, clips=(), *, extensions: dict | None = None, images=(),
+                 compress: str | None = None) -> bytes:
     """The GLB file that :func:`write` would write, as bytes. ``extensions``: glTF
     extension objects by name for the document's top level (e.g. ``VRMC_vrm``), listed
     in ``extensionsUsed``; node i is joint i of ``avatar.skeleton``. ``images``: more
     (H, W, 3 or 4) uint8 sRGB images to store (a thumbnail), each with a texture; they
     follow the base colour's, so image and texture k of them have index k, plus 1 when
-    the mesh has a texture."""
-    doc, blob = _build(avatar, tuple(clips), extensions, tuple(images))
+    the mesh has a texture. ``compress``: see :func:`write`."""
+    doc, blob = _document(avatar, clips, extensions, images, compress)
+    if compress is not None:
+        return _glb(doc, blob)
     doc.set_binary_blob(blob)
     return b"".join(doc.save_to_bytes())
 
 
-def write(path, avatar: Avatar, clips=(), *, binary: bool | None = None) -> Path:
+def _glb(doc: gl.GLTF2, blob: bytes) -> bytes:
+    """GLB bytes of ``doc`` with ``blob`` as buffer 0's BIN chunk, the other buffers as
+    they are (pygltflib's writer packs every buffer into one, which would give meshopt's
+    fallback buffer bytes of its own)."""
+    text = doc.gltf_to_json().encode("utf-8")
+    text += b" " * ((-len(text)) % 4)
+    blob += b"\0" * ((-len(blob)) % 4)
+    size = 12 + 8 + len(text) + 8 + len(blob)
+    return b"".join([struct.pack("<4sII", b"glTF", 2, size), struct.pack("<II", len(text), 0x4E4F534A), text,
+                     struct.pack("<II", len(blob), 0x004E4942), blob])
+
+
+def write(path, avatar: Avatar, clips=(), *, binary: bool | None = None, compress: str | None = None) -> Path:
     """Write ``avatar`` (and ``clips``, each animating ``avatar.skeleton``) to ``path``.
 
     binary: GLB (one file) or ``.gltf`` + ``.bin``; by default from the suffix
         (``.glb`` -> binary). The file appears in one rename: never half-written.
+    compress: None, or "meshopt": the geometry compressed losslessly with meshopt
+        (EXT_meshopt_compression, which three.js, Babylon.js, Godot, Unity's glTFast
+        and gltfpack read; a scanned person's 19.6 MB GLB becomes about 7 MB). A reader
+        without meshopt support cannot open such a file, and VRM applications do not
+        read it, so VRM files are never compressed.
     Returns the path written.
     """
     if not isinstance(avatar, Avatar):
@@ -302,9 +394,9 @@ def write(path, avatar: Avatar, clips=(), *, binary: bool | None = None) -> Path
     if binary is None:
         binary = path.suffix.lower() != ".gltf"
     if binary:
-        write_bytes(path, to_glb_bytes(avatar, clips))
+        write_bytes(path, to_glb_bytes(avatar, clips, compress=compress))
         return path
-    doc, blob = _build(avatar, tuple(clips))
+    doc, blob = _document(avatar, clips, None, (), compress)
     bin_path = path.with_suffix(".bin")
     doc.buffers[0].uri = bin_path.name
     write_bytes(bin_path, blob)

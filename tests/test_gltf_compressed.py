@@ -226,3 +226,80 @@ def test_a_static_body_packed_by_gltfpack_rigs_as_its_original(shared_data, tmp_
     assert max(np.linalg.norm(a[k] - b[k]) for k in a) < 5e-3
     errors = [np.linalg.norm(a[k] - p) for k, p in body.joints.items()]
     assert np.mean(errors) <= 0.015 and np.max(errors) <= 0.04
+
+
+@pytest.fixture(scope="module")
+def person():
+    """The parametric human rigged, with its vertex colours (a capture's content)."""
+    from dataclasses import replace
+
+    from avatars import Avatar
+    from capture.rigging import rig_mesh
+    from capture.subjects import HumanShape, MeshingSettings, parametric_human
+
+    human = parametric_human(HumanShape(), MeshingSettings(voxel=0.01))
+    avatar, _ = rig_mesh(human.vertices, human.faces)
+    return Avatar(replace(avatar.mesh, colors=human.colors), avatar.skeleton, avatar.meta)
+
+
+def test_we_write_meshopt_that_reads_back_exactly(person, tmp_path):
+    """Our meshopt files (lossless: no quantisation, no filters, the vertex order kept):
+    every vertex attribute reads back bit for bit, every triangle with its winding (the
+    codec may start it at another corner), the clips exactly; another decoder
+    (glTF-Transform's, zeux's JavaScript one) reads them too; the file is well under half
+    the size."""
+    from avatars.animation import motion_set_onto
+
+    clips, _ = motion_set_onto(person)
+    plain = gltf.write(tmp_path / "plain.glb", person, clips)
+    packed = gltf.write(tmp_path / "packed.glb", person, clips, compress="meshopt")
+    doc = gl.GLTF2().load(str(plain))
+    assert "EXT_meshopt_compression" not in (doc.extensionsUsed or [])
+    # Measured: 0.42 of the size for this person with its five clips (0.38 for a
+    # 222K-vertex scan's mesh: 19.6 -> 7.5 MB).
+    assert packed.stat().st_size < 0.5 * plain.stat().st_size, (packed.stat().st_size, plain.stat().st_size)
+    a, clips_a = gltf.read(plain)
+    b, clips_b = gltf.read(packed)
+    for name in ("vertices", "normals", "joints", "weights", "colors", "inverse_bind"):
+        assert np.array_equal(getattr(a.mesh, name), getattr(b.mesh, name)), name
+    rotations = [np.roll(a.mesh.faces, -r, axis=1) for r in range(3)]
+    keys = {tuple(row) for r in rotations for row in r}
+    assert all(tuple(row) in keys for row in b.mesh.faces)
+    assert len({tuple(np.roll(row, -int(np.argmin(row)))) for row in b.mesh.faces}) == a.mesh.face_count
+    for x, y in zip(clips_a, clips_b):
+        assert x.name == y.name and np.array_equal(x.rotations, y.rotations)
+    split = gltf.write(tmp_path / "split.gltf", person, compress="meshopt")     # .gltf + .bin
+    assert np.array_equal(gltf.read(split)[0].mesh.colors, a.mesh.colors)
+    again = _compress(packed, tmp_path / "again.glb", "draco")       # glTF-Transform decodes it
+    c, _ = _read(again)
+    assert c.mesh.face_count == a.mesh.face_count
+
+
+def test_three_js_draws_our_meshopt_file_as_the_plain_one(person, tmp_path):
+    import threejs
+    from gl_fixture import front_camera
+    from threejs import compare
+
+    if threejs.missing():
+        pytest.fail(f"{threejs.missing()}: run make test")
+    plain = gltf.write(tmp_path / "plain.glb", person)
+    packed = gltf.write(tmp_path / "packed.glb", person, compress="meshopt")
+    camera = front_camera(center=(0.0, 0.95, 0.0), distance=2.6, size=(240, 320))
+    a, b = threejs.render(plain, camera), threejs.render(packed, camera)
+    overlap, diff = compare(a, a[..., 3] > 0, b, b[..., 3] > 0)
+    assert (a[..., 3] > 0).mean() > 0.05 and overlap == 1.0 and diff.max() == 0, (overlap, diff.max())
+
+
+def test_bad_compression_requests_are_refused(person, tmp_path, monkeypatch):
+    from avatar_cli.main import main
+
+    with pytest.raises(gltf.GltfError, match="compress: expected one of"):
+        gltf.write(tmp_path / "x.glb", person, compress="zip")
+    monkeypatch.setitem(sys.modules, "meshoptimizer", None)
+    with pytest.raises(gltf.GltfError, match=r"writing meshopt-compressed files needs meshoptimizer"):
+        gltf.write(tmp_path / "x.glb", person, compress="meshopt")
+    assert not (tmp_path / "x.glb").exists()
+    monkeypatch.undo()
+    mesh = tmp_path / "body.ply"
+    person.mesh.to_trimesh().export(mesh)
+    assert main(["rig", str(mesh), "-o", str(tmp_path / "body.vrm"), "--compress", "meshopt"]) == 2

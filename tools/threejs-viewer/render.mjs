@@ -20,6 +20,7 @@
 // The background is transparent: alpha 0 where nothing was drawn.
 import * as THREE from "three";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
+import { MeshoptDecoder } from "three/addons/libs/meshopt_decoder.module.js";
 import { VRMLoaderPlugin, VRMMetaLoaderPlugin } from "@pixiv/three-vrm";
 
 const post = (body) => fetch("/result", { method: "POST", body });
@@ -36,7 +37,7 @@ renderer.setSize(width, height);
 renderer.setClearColor(0x000000, 0);
 document.body.appendChild(renderer.domElement);
 
-const loader = new GLTFLoader();
+const loader = new GLTFLoader().setMeshoptDecoder(MeshoptDecoder);   // EXT_meshopt_compression files
 const asVrm = q.get("vrm") === "1";
 if (asVrm) {
   loader.register((parser) => new VRMLoaderPlugin(parser, {
