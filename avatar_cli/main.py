@@ -163,6 +163,14 @@ def cmd_library_add(args) -> int:
     return 0
 
 
+def cmd_library_compress(args) -> int:
+    lib = _library(args, create=True)
+    lib.set_compression(None if args.how == "none" else args.how)
+    said = "compressed with meshopt (lossless)" if args.how == "meshopt" else "plain glTF"
+    print(f"captures added to {lib.root} from now on: {said}; earlier ones keep theirs")
+    return 0
+
+
 def _compression(args) -> str | None:
     """``--compress`` (None unless asked); refused for a .vrm before any work is done."""
     compress = getattr(args, "compress", None)
@@ -640,6 +648,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="VRM 1.0 (default) or 0.x, for applications that read only the older version")
     with_texture(s)
     s.set_defaults(func=cmd_library_export)
+    s = with_lib(lsub.add_parser("compress", help="store the captures added from now on compressed "
+                                                  "(meshopt, lossless: about 0.4 of the size) or not"))
+    s.add_argument("how", choices=("meshopt", "none"))
+    s.set_defaults(func=cmd_library_compress)
 
     s = sub.add_parser("capture", help="record the four key poses (simulated or a real sensor)")
     src = s.add_mutually_exclusive_group(required=True)

@@ -3,7 +3,7 @@
 Layout (DESIGN.md, "The on-disk library")::
 
     <library>/
-      library.json                   {"format": 1}
+      library.json                   {"format": 1} (and "compress": "meshopt" when set)
       subjects/<subject-id>/
         subject.json                 id, display_name, created (ISO UTC), notes
         captures/<UTC timestamp, e.g. 2026-12-13T101500Z>/
@@ -427,6 +427,46 @@ class Library:
             _fsync_dir(self.root)
             staging.rmdir()
 
+    # -- settings ---------------------------------------------------------------
+
+    @property
+    def compression(self) -> str | None:
+        """How new captures' ``avatar.glb`` is compressed: None (plain glTF), or
+        "meshopt" (lossless, about 0.4 of the size: :func:`avatars.gltf.write`). A
+        setting in ``library.json``; captures already written keep theirs."""
+        try:
+            value = _read_json(self.root / LIBRARY_FILE).get("compress")
+        except (OSError, ValueError) as exc:
+            raise LibraryError(f"{self.root / LIBRARY_FILE}: {_describe(exc)}") from None
+        if value not in (None, "meshopt"):
+            raise LibraryError(f"{self.root / LIBRARY_FILE}: compress {value!r} is not meshopt")
+        return value
+
+    def set_compression(self, compress: str | None) -> None:
+        """Compress the captures added from now on (``"meshopt"``) or not (None); the
+        setting goes into ``library.json`` atomically, under the writers' lock. Refused
+        when meshopt cannot be written here (the ``meshopt`` extra is missing)."""
+        from . import gltf
+
+        if compress not in gltf.COMPRESSIONS:
+            raise LibraryError(f"compress: expected None or 'meshopt', got {compress!r}")
+        if compress == "meshopt":
+            try:
+                import meshoptimizer  # noqa: F401
+            except ImportError:
+                raise LibraryError("compress 'meshopt' needs meshoptimizer "
+                                   "(pip install 'rapid-avatar[meshopt]')") from None
+        with self._lock():
+            record = _read_json(self.root / LIBRARY_FILE)
+            record.pop("compress", None)
+            if compress is not None:
+                record["compress"] = compress
+            staging = self._new_staging()
+            _write_file(staging / LIBRARY_FILE, _json_bytes(record, LIBRARY_FILE))
+            os.replace(staging / LIBRARY_FILE, self.root / LIBRARY_FILE)
+            _fsync_dir(self.root)
+            staging.rmdir()
+
     def _check_format(self) -> None:
         path = self.root / LIBRARY_FILE
         try:
@@ -705,7 +745,8 @@ class Library:
         from . import gltf
 
         files = record["files"]
-        files[AVATAR_FILE] = _write_file(staging / AVATAR_FILE, gltf.to_glb_bytes(avatar, clips))
+        files[AVATAR_FILE] = _write_file(staging / AVATAR_FILE,
+                                         gltf.to_glb_bytes(avatar, clips, compress=self.compression))
         self._stage("glb-written")
         if preview_png is not None:
             files[PREVIEW_FILE] = _write_file(staging / PREVIEW_FILE, preview_png)

@@ -756,3 +756,41 @@ def test_clips_stored_with_a_capture_load_back(tmp_path):
     assert lib.load(cap).mesh.vertex_count == avatar.mesh.vertex_count
     bare = lib.add_capture("ann", a, "2026-12-02T08:00:00Z")
     assert lib.load_animated(bare)[1] == []
+
+
+def test_a_compressed_library_stores_new_captures_in_meshopt(tmp_path, capsys):
+    """`avatar library compress meshopt`: captures added afterwards are meshopt GLBs
+    (lossless: they load bit for bit as the avatar added), smaller; the one added before
+    is untouched, byte for byte; `none` turns it off again."""
+    from avatar_cli.main import main
+    from avatars.synthetic import bend_clip_rotations
+    from motions import Clip
+
+    root = tmp_path / "lib"
+    lib = Library.open(root, create=True)
+    lib.add_subject("ann")
+    a = tube_avatar(joints=3)
+    clip = Clip(a.skeleton, 30.0, bend_clip_rotations(a.skeleton, 31), [[0, 0, 0]] * 31, name="bend")
+    first = lib.add_capture("ann", a, "2026-12-01T08:00:00Z", clips=[clip])
+    glb = next(root.glob("subjects/ann/captures/2026-12-01T080000Z/avatar.glb"))
+    before = glb.read_bytes()
+    assert lib.compression is None
+    assert main(["library", "compress", "meshopt", "--library", str(root)]) == 0
+    assert "from now on: compressed with meshopt" in capsys.readouterr().out
+    assert Library.open(root).compression == "meshopt"
+    second = lib.add_capture("ann", a, "2026-12-02T08:00:00Z", clips=[clip])
+    packed = next(root.glob("subjects/ann/captures/2026-12-02T080000Z/avatar.glb"))
+    assert b"EXT_meshopt_compression" in packed.read_bytes()[:4096]
+    assert packed.stat().st_size < glb.stat().st_size
+    assert glb.read_bytes() == before                       # the earlier capture untouched
+    x, clips_x = lib.load_animated(first)
+    y, clips_y = lib.load_animated(second)
+    for name in ("vertices", "normals", "joints", "weights", "inverse_bind"):
+        assert np.array_equal(getattr(x.mesh, name), getattr(y.mesh, name)), name
+    assert np.array_equal(clips_x[0].rotations, clips_y[0].rotations)
+    assert main(["library", "compress", "none", "--library", str(root)]) == 0
+    third = lib.add_capture("ann", a, "2026-12-03T08:00:00Z")
+    plain = next(root.glob("subjects/ann/captures/2026-12-03T080000Z/avatar.glb"))
+    assert b"EXT_meshopt_compression" not in plain.read_bytes()[:4096] and lib.load(third).mesh.vertex_count
+    with pytest.raises(LibraryError, match="compress: expected None or 'meshopt'"):
+        lib.set_compression("zip")
