@@ -56,6 +56,7 @@ from .mesh import (
     INFLUENCES,
     WEIGHT_SUM_TOLERANCE,
     MaterialMaps,
+    MeshError,
     SkinnedMesh,
     normalize_weights,
     vertex_normals,
@@ -625,7 +626,10 @@ def _world_matrices(d: _Doc, parents: np.ndarray, local: np.ndarray) -> np.ndarr
 def _rigid(world: np.ndarray, what: str, d: _Doc) -> tuple[np.ndarray, np.ndarray, float]:
     """Positions (..., 3), rotations (..., 4) of world matrices, and the largest
     relative deviation of their scale from uniform."""
-    t, r, s = quat.decompose_trs(world)
+    try:
+        t, r, s = quat.decompose_trs(world)
+    except ValueError:                   # scipy: a null or mirrored frame (corrupt data)
+        raise d.fail(f"{what}: a degenerate transform (zero scale or mirrored): corrupt data") from None
     if np.any(s <= 0):
         raise d.fail(f"{what}: a mirrored (negative-scale) joint transform is not supported")
     spread = float(np.max(np.abs(s / s.mean(axis=-1, keepdims=True) - 1.0))) if s.size else 0.0
@@ -934,7 +938,10 @@ def _clean_influences(d: _Doc, prims: list[dict], note: dict) -> None:
         jts, wts = prim["joints"], prim["weights"]
         off = np.abs(wts.sum(axis=1) - 1.0) > WEIGHT_SUM_TOLERANCE
         if np.any(off) or wts.shape[1] != INFLUENCES:
-            jts, wts = _top_influences(jts, wts)
+            try:
+                jts, wts = _top_influences(jts, wts)
+            except MeshError as exc:          # a vertex weighted to nothing
+                raise d.fail(str(exc)) from None
             renormalized += int(off.sum())
         jts = np.where(wts > 0, jts, 0)   # unused slots name joint 0 (the validator warns otherwise)
         prim["joints"], prim["weights"] = jts.astype(np.uint16), wts.astype(np.float32)
@@ -1134,6 +1141,8 @@ def _read_primitives(d: _Doc, gmesh: gl.Mesh, skinned: bool = True) -> list[dict
              else np.arange(len(v)))
         if len(f) % 3:
             raise d.fail(f"mesh primitive {p_i}: {len(f)} indices is not a multiple of 3")
+        if len(f) and (f.min() < 0 or f.max() >= len(v)):
+            raise d.fail(f"mesh primitive {p_i}: index {int(f.max())} refers to no vertex (it has {len(v)})")
         c = None
         if a.COLOR_0 is not None:
             c = d.accessor(a.COLOR_0).astype(np.float64)
@@ -1465,7 +1474,13 @@ _COMMON_RATES = (24.0, 25.0, 30.0, 48.0, 50.0, 60.0, 100.0, 120.0)
 _MIN_IMPORT_FPS, _MAX_IMPORT_FPS = 24.0, 120.0
 
 
+#: The longest animation read (frames at its rate): more is corrupt times, not motion.
+_MAX_IMPORT_FRAMES = 1_000_000
+
+
 def _frame_times(d: _Doc, inputs: list[np.ndarray], fps_hint: float | None):
+    if any(len(x) > 1 and np.any(np.diff(x) <= 0) for x in inputs):
+        raise d.fail("an animation's key times do not increase (glTF requires them to)")
     start = min(float(x[0]) for x in inputs)
     end = max(float(x[-1]) for x in inputs)
     if fps_hint:
@@ -1486,6 +1501,9 @@ def _frame_times(d: _Doc, inputs: list[np.ndarray], fps_hint: float | None):
         # Sparse keys (RiggedFigure has two, 1.25 s apart) are resampled, losslessly for
         # linear keys, to a rate the runtime can blend with other clips.
         fps = min(max(fps, _MIN_IMPORT_FPS), _MAX_IMPORT_FPS)
+    if not 0 < fps < 1e4 or (end - start) * fps > _MAX_IMPORT_FRAMES:
+        raise d.fail(f"an animation spans {end - start:.6g} s at {fps:.6g} fps: more than "
+                     f"{_MAX_IMPORT_FRAMES:,} frames (corrupt key times?)")
     count = int(round((end - start) * fps)) + 1
     return start, fps, start + np.arange(count) / fps
 

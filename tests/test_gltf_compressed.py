@@ -303,3 +303,33 @@ def test_bad_compression_requests_are_refused(person, tmp_path, monkeypatch):
     mesh = tmp_path / "body.ply"
     person.mesh.to_trimesh().export(mesh)
     assert main(["rig", str(mesh), "-o", str(tmp_path / "body.vrm"), "--compress", "meshopt"]) == 2
+
+
+@pytest.mark.parametrize("how", [None, "draco", "gltfpack"])
+def test_corrupt_bytes_give_one_clear_error_or_a_mesh(cesium, tmp_path, how):
+    """Bytes of the binary chunk overwritten at random (50 files, 1-20 bytes each: the
+    geometry, its compressed streams, the skin, the animation): each file either reads
+    (a changed value can be a valid one) or fails with a GltfError naming it, never
+    another exception (before: scipy's on a degenerate joint frame, an unbounded
+    allocation for corrupt key times, faces or weights rejected without the file's
+    name)."""
+    import struct
+
+    path = cesium if how is None else _compress(cesium, tmp_path / f"{how}.glb", how)
+    data = path.read_bytes()
+    start = 20 + struct.unpack_from("<I", data, 12)[0] + 8
+    size = len(data) - start
+    rng = np.random.default_rng(11)
+    failed = 0
+    for _ in range(50):
+        b = bytearray(data)
+        for _ in range(int(rng.integers(1, 21))):
+            b[start + int(rng.integers(0, size // 2))] = int(rng.integers(0, 256))
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")       # ours, and Pillow's on a damaged image
+                gltf.read_bytes(bytes(b), "corrupt.glb")
+        except gltf.GltfError as exc:
+            assert str(exc).startswith("corrupt.glb: "), exc
+            failed += 1
+    assert failed > 0
