@@ -219,11 +219,7 @@ def _build(avatar: Avatar, clips, extensions: dict | None = None, images=()) -> 
         material.alphaMode, material.alphaCutoff = "MASK", mesh.alpha_cutoff
     doc.materials.append(material)
     for image in images:                  # extra images (a thumbnail), each with a texture
-        image = _image_array(image)
-        doc.images.append(gl.Image(bufferView=buf.view(_png_bytes(image)), mimeType="image/png"))
-        if not doc.samplers:
-            doc.samplers.append(gl.Sampler(magFilter=9729, minFilter=9987, wrapS=10497, wrapT=10497))
-        doc.textures.append(gl.Texture(sampler=0, source=len(doc.images) - 1))
+        texture(_image_array(image))
     indices = buf.accessor(mesh.faces.reshape(-1), _UINT, "SCALAR", target=_ELEMENT_ARRAY_BUFFER)
     doc.meshes.append(gl.Mesh(name="avatar", primitives=[
         gl.Primitive(attributes=attrs, indices=indices, material=0, mode=4)]))
@@ -356,8 +352,8 @@ def to_glb_bytes(avatar: Avatar, clips=(), *, extensions: dict | None = None, im
     extension objects by name for the document's top level (e.g. ``VRMC_vrm``), listed
     in ``extensionsUsed``; node i is joint i of ``avatar.skeleton``. ``images``: more
     (H, W, 3 or 4) uint8 sRGB images to store (a thumbnail), each with a texture; they
-    follow the base colour's, so image and texture k of them have index k, plus 1 when
-    the mesh has a texture. ``compress``: see :func:`write`."""
+    follow the material's, so image and texture k of them have index k plus
+    :func:`material_image_count`. ``compress``: see :func:`write`."""
     doc, blob = _document(avatar, clips, extensions, images, compress)
     if compress is not None:
         return _glb(doc, blob)
