@@ -171,6 +171,69 @@ def cmd_library_compress(args) -> int:
     return 0
 
 
+def cmd_library_verify(args) -> int:
+    lib = _library(args)
+
+    def say(item) -> None:
+        if not args.json:
+            where = f"{item.subject_id}/{item.capture_id}" if item.capture_id else item.subject_id
+            print(f"  {where:<44} " + (f"DAMAGED: {item.problem}" if item.problem
+                                       else f"ok ({item.files} files, {item.bytes / 1e6:.1f} MB)"))
+
+    items = lib.check(args.subjects or None, parse=args.parse, progress=say)
+    bad = [i for i in items if i.problem]
+    leftovers = lib.unfinished_writes()
+    if args.json:
+        _print_json({"library": str(lib.root), "checked": [i.to_json() for i in items],
+                     "damaged": len(bad), "unfinished_writes": leftovers})
+    else:
+        captures = sum(i.capture_id is not None for i in items)
+        how = "sha256 and glTF" if args.parse else "sha256"
+        print(f"library {lib.root}: {captures} captures checked ({how}), "
+              + (f"{len(bad)} damaged" if bad else "all sound")
+              + (f"; {leftovers} unfinished writes in .tmp (the next writer removes them)"
+                 if leftovers else ""))
+    return 1 if bad else 0
+
+
+def cmd_library_remove(args) -> int:
+    lib = _library(args)
+    subject = lib.subject(args.subject)
+    if args.capture:
+        targets = [lib.capture(args.subject, c) for c in dict.fromkeys(args.capture)]
+        what = (f"{len(targets)} capture{'s' if len(targets) > 1 else ''} of {subject.id}: "
+                + ", ".join(c.id for c in targets))
+    else:
+        count = len(lib.captures(args.subject))
+        theirs = {0: "it has no captures", 1: "its one capture"}.get(count, f"all {count} of its captures")
+        what = f"subject {subject.id} ({subject.display_name})" + (
+            f" and {theirs}" if count else f" ({theirs})")
+    if not args.yes:
+        if not sys.stdin.isatty():
+            raise ValueError(f"would remove {what}; nothing removed: add --yes to remove")
+        if input(f"remove {what} from {lib.root}? [y/N] ").strip().lower() not in ("y", "yes"):
+            print("nothing removed")
+            return 1
+    if args.capture:
+        for c in targets:
+            lib.remove_capture(args.subject, c.id)
+    else:
+        lib.remove_subject(args.subject)
+    print(f"removed {what} from {lib.root}")
+    return 0
+
+
+def cmd_library_edit(args) -> int:
+    if args.name is None and args.notes is None:
+        raise ValueError("library edit: give --name and/or --notes")
+    s = _library(args).update_subject(args.subject, display_name=args.name, notes=args.notes)
+    if args.json:
+        _print_json({"id": s.id, "display_name": s.display_name, "notes": s.notes})
+    else:
+        print(f"{s.id}: display name {s.display_name!r}" + (f", notes {s.notes!r}" if s.notes else ""))
+    return 0
+
+
 def _compression(args) -> str | None:
     """``--compress`` (None unless asked); refused for a .vrm before any work is done."""
     compress = getattr(args, "compress", None)
@@ -652,6 +715,23 @@ def build_parser() -> argparse.ArgumentParser:
                                                   "(meshopt, lossless: about 0.4 of the size) or not"))
     s.add_argument("how", choices=("meshopt", "none"))
     s.set_defaults(func=cmd_library_compress)
+    s = with_lib(lsub.add_parser("verify", help="read back every file of every capture and check "
+                                                "it against the sha256 its capture.json records"))
+    s.add_argument("subjects", nargs="*", metavar="SUBJECT", help="only these subjects (default all)")
+    s.add_argument("--parse", action="store_true", help="also read each avatar.glb as glTF")
+    s.set_defaults(func=cmd_library_verify)
+    s = with_lib(lsub.add_parser("remove", help="remove captures of a subject, or the subject with "
+                                                "all its captures (asks first; --yes to skip)"))
+    s.add_argument("subject")
+    s.add_argument("--capture", action="append", metavar="ID",
+                   help="remove this capture only (repeatable); without it the whole subject goes")
+    s.add_argument("--yes", action="store_true", help="do not ask")
+    s.set_defaults(func=cmd_library_remove)
+    s = with_lib(lsub.add_parser("edit", help="change a subject's display name or notes"))
+    s.add_argument("subject")
+    s.add_argument("--name", help="the new display name")
+    s.add_argument("--notes", help="the new notes (replacing the old)")
+    s.set_defaults(func=cmd_library_edit)
 
     s = sub.add_parser("capture", help="record the four key poses (simulated or a real sensor)")
     src = s.add_mutually_exclusive_group(required=True)

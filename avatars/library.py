@@ -26,6 +26,11 @@ Reading is tolerant: a damaged ``subject.json`` or ``capture.json`` yields an en
 checks ``avatar.glb`` against the size and sha256 recorded in ``capture.json`` before
 parsing it and raises :class:`DamagedCapture` naming the file and the problem.
 
+Removing is atomic too: a capture or a subject leaves the listing in one rename (into
+``.tmp/``, under the lock) and its files are deleted after; a crash in between leaves
+them in ``.tmp`` for the next writer to delete. Nothing else removes anything: adding,
+editing and reading never touch another capture.
+
 Names a user types are validated before they touch a path: subject ids must match
 :data:`SUBJECT_ID_RULE`; capture ids must be names this library makes
 (:data:`CAPTURE_ID_RULE`), so no path can leave the library root.
@@ -84,6 +89,10 @@ CAPTURE_STAGES = ("locked", "staging-created", "glb-written", "preview-written",
                   "scans-written", "capture-json-written", "before-rename", "after-rename",
                   "done")
 SUBJECT_STAGES = ("subject-locked", "subject-staged", "subject-after-rename")
+#: The points of :meth:`Library.remove_capture` / :meth:`Library.remove_subject` and of
+#: :meth:`Library.update_subject` at which ``stage_hook`` is called (test-only, as above).
+REMOVE_STAGES = ("remove-locked", "remove-after-rename", "remove-done")
+EDIT_STAGES = ("edit-locked", "edit-staged", "edit-after-replace")
 
 #: Keys of ``Avatar.meta`` that the library sets: in avatar.glb and in loaded avatars they
 #: name the capture (``subject``, ``capture``, ``captured_at``).
@@ -185,6 +194,26 @@ class Capture:
         return (self.captured_at, int(suffix), self.id)
 
 
+@dataclass(frozen=True)
+class Checked:
+    """What :meth:`Library.check` found for one capture, or for a subject's own record
+    (``capture_id`` None).
+
+    problem: None when sound, else what is wrong, naming the file.
+    files, bytes: how many recorded files were read back, and their size in bytes.
+    """
+
+    subject_id: str
+    capture_id: str | None
+    problem: str | None
+    files: int = 0
+    bytes: int = 0
+
+    def to_json(self) -> dict:
+        return {"subject": self.subject_id, "capture": self.capture_id,
+                "problem": self.problem, "files": self.files, "bytes": self.bytes}
+
+
 # --------------------------------------------------------------------------- helpers
 
 
@@ -242,6 +271,18 @@ def parse_time(value, what: str = "captured_at") -> datetime:
         raise LibraryError(f"{what}: {value.isoformat()} has no time zone; give an aware "
                            f"datetime or an ISO string with an offset (e.g. ...Z or +01:00)")
     return value.astimezone(UTC)
+
+
+def _check_text(value, what: str, where: str, *, one_line: bool) -> str:
+    """``value`` when it is a string (one line of printable text when ``one_line``:
+    display names appear in listings, timelines and VRM metadata), else LibraryError."""
+    if not isinstance(value, str):
+        raise LibraryError(f"{where}: {what} must be a string, got {type(value).__name__}")
+    allowed = "" if one_line else "\n\t"
+    bad = sorted({repr(ch) for ch in value if not ch.isprintable() and ch not in allowed})
+    if bad:
+        raise LibraryError(f"{where}: {what} holds control characters ({', '.join(bad[:3])})")
+    return value
 
 
 def _iso(t: datetime) -> str:
@@ -534,10 +575,10 @@ class Library:
         """Create a subject; SubjectExists when the id is taken. The folder appears
         complete (subject.json and an empty captures/) in one rename."""
         validate_subject_id(subject_id)
-        if display_name is not None and not isinstance(display_name, str):
-            raise LibraryError(f"subject {subject_id!r}: display_name must be a string")
-        if not isinstance(notes, str):
-            raise LibraryError(f"subject {subject_id!r}: notes must be a string")
+        where = f"subject {subject_id!r}"
+        if display_name is not None:
+            _check_text(display_name, "display_name", where, one_line=True)
+        _check_text(notes, "notes", where, one_line=False)
         record = {"format": SUBJECT_FORMAT, "id": subject_id,
                   "display_name": display_name or subject_id, "created": _iso(_now()),
                   "notes": notes}
@@ -560,6 +601,80 @@ class Library:
             self._stage("subject-after-rename")
             _fsync_dir(target.parent)
         return self._read_subject(subject_id)
+
+    def update_subject(self, subject_id: str, display_name: str | None = None,
+                       notes: str | None = None) -> Subject:
+        """Change a subject's display name and/or notes (None: keep). subject.json is
+        replaced in one rename under the lock; its other fields, and every capture, are
+        kept. Refused when subject.json is damaged (the message names the problem)."""
+        where = f"subject {subject_id!r}"
+        validate_subject_id(subject_id)
+        if display_name is not None:
+            _check_text(display_name, "display_name", where, one_line=True)
+            if not display_name.strip():
+                raise LibraryError(f"{where}: display_name is empty")
+        if notes is not None:
+            _check_text(notes, "notes", where, one_line=False)
+        with self._lock():
+            self._stage("edit-locked")
+            self._clean_staging()
+            path = self._existing_subject(subject_id)
+            current = self._read_subject(subject_id)
+            if current.error is not None:
+                raise LibraryError(f"cannot edit: {current.error}")
+            record = _read_json(path / SUBJECT_FILE)
+            if display_name is not None:
+                record["display_name"] = display_name
+            if notes is not None:
+                record["notes"] = notes
+            staging = self._new_staging()
+            _write_file(staging / SUBJECT_FILE, _json_bytes(record, SUBJECT_FILE))
+            self._stage("edit-staged")
+            os.replace(staging / SUBJECT_FILE, path / SUBJECT_FILE)
+            self._stage("edit-after-replace")
+            _fsync_dir(path)
+            staging.rmdir()
+        return self._read_subject(subject_id)
+
+    def remove_subject(self, subject_id: str) -> Subject:
+        """Remove a subject and every capture of it (a person who asks to be erased):
+        the folder leaves the listing in one rename, then its files are deleted.
+        Returns the subject as it was listed."""
+        validate_subject_id(subject_id)
+        with self._lock():
+            self._stage("remove-locked")
+            self._clean_staging()
+            path = self._existing_subject(subject_id)
+            removed = self._read_subject(subject_id)
+            self._discard(path)
+        return removed
+
+    def remove_capture(self, subject_id: str, capture_id: str) -> Capture:
+        """Remove one capture (a failed scan, a capture added by mistake), damaged or
+        not: its folder leaves the listing in one rename, then its files (and the
+        runtime's caches in it) are deleted. The subject and its other captures are
+        untouched. Returns the capture as it was listed."""
+        path = self.capture_path(subject_id, capture_id)
+        with self._lock():
+            self._stage("remove-locked")
+            self._clean_staging()
+            removed = self.capture(subject_id, capture_id)
+            self._discard(path)
+        return removed
+
+    def _discard(self, path: Path) -> None:
+        """Rename ``path`` into ``.tmp`` (gone from every listing in one step), fsync its
+        old parent, then delete it (call with the lock held)."""
+        tmp = self.root / TMP_DIR
+        if not tmp.is_dir():
+            tmp.mkdir()
+            _fsync_dir(self.root)
+        grave = tmp / uuid.uuid4().hex
+        os.rename(path, grave)
+        self._stage("remove-after-rename")
+        _fsync_dir(path.parent)
+        shutil.rmtree(grave)
+        self._stage("remove-done")
 
     # -- captures ---------------------------------------------------------------
 
@@ -867,18 +982,77 @@ class Library:
         record = self.capture(subject_id, capture_id)
         if record.error is not None:
             raise DamagedCapture(record.error)
-        where = f"capture {subject_id}/{capture_id}"
-        for rel, expected in sorted(record.files.items()):
-            path = record.path / rel
+        problem = self._check_capture(record, parse=False).problem
+        if problem is not None:
+            raise DamagedCapture(problem)
+
+    def check(self, subject_ids=None, parse: bool = False,
+              progress: Callable[[Checked], None] | None = None) -> list[Checked]:
+        """Read back every file of every capture (of ``subject_ids``, default all) and
+        compare it with the size and sha256 its capture.json records, as ``git fsck``
+        does; parse: also read each avatar.glb as glTF. One :class:`Checked` per capture,
+        plus one per subject whose subject.json is damaged; ``progress`` is called with
+        each as it is done. Only reads; UnknownSubject for an id not in the library."""
+        ids = [s.id for s in self.subjects()] if subject_ids is None else list(subject_ids)
+        for subject_id in ids:
+            self._existing_subject(subject_id)
+        out: list[Checked] = []
+
+        def done(item: Checked) -> None:
+            out.append(item)
+            if progress is not None:
+                progress(item)
+
+        for subject_id in ids:
+            subject = self._read_subject(subject_id)
+            if subject.error is not None:
+                done(Checked(subject_id, None, subject.error))
+            for capture in self.captures(subject_id):
+                done(self._check_capture(capture, parse))
+        return out
+
+    def _check_capture(self, capture: Capture, parse: bool) -> Checked:
+        where = f"capture {capture.subject_id}/{capture.id}"
+        if capture.error is not None:
+            return Checked(capture.subject_id, capture.id, capture.error)
+        count = size = 0
+        for rel, expected in sorted(capture.files.items()):
+            if Path(rel).is_absolute() or ".." in Path(rel).parts:
+                return Checked(capture.subject_id, capture.id, f"{where}: {capture.path / CAPTURE_FILE} "
+                               f"records a file outside the capture: {rel!r}", count, size)
+            path = capture.path / rel
             try:
                 found = _hash_file(path)
             except OSError as exc:
-                raise DamagedCapture(f"{where}: {path}: {_describe(exc)}") from None
-            if found["bytes"] != expected.get("bytes"):
-                raise DamagedCapture(f"{where}: {path}: expected {expected.get('bytes')} "
-                                     f"bytes, found {found['bytes']}")
+                return Checked(capture.subject_id, capture.id, f"{where}: {path}: {_describe(exc)}",
+                               count, size)
+            if not isinstance(expected, dict) or found["bytes"] != expected.get("bytes"):
+                want = expected.get("bytes") if isinstance(expected, dict) else None
+                return Checked(capture.subject_id, capture.id, f"{where}: {path}: expected {want} "
+                               f"bytes, found {found['bytes']}", count, size)
             if found["sha256"] != expected.get("sha256"):
-                raise DamagedCapture(f"{where}: {path}: checksum mismatch")
+                return Checked(capture.subject_id, capture.id, f"{where}: {path}: checksum "
+                               f"mismatch: sha256 is {found['sha256'][:16]}..., {CAPTURE_FILE} "
+                               f"records {str(expected.get('sha256'))[:16]}...", count, size)
+            count, size = count + 1, size + found["bytes"]
+        if parse:
+            from . import gltf
+
+            path = capture.path / AVATAR_FILE
+            try:
+                gltf.read_bytes(path.read_bytes(), str(path))
+            except (ValueError, OSError) as exc:
+                return Checked(capture.subject_id, capture.id,
+                               f"{where}: {path} does not parse as glTF: {exc}", count, size)
+        return Checked(capture.subject_id, capture.id, None, count, size)
+
+    def unfinished_writes(self) -> int:
+        """How many entries crashed writers (or removals) left in ``.tmp``; the next
+        writer deletes them."""
+        try:
+            return sum(1 for _ in os.scandir(self.root / TMP_DIR))
+        except FileNotFoundError:
+            return 0
 
     # -- timeline -----------------------------------------------------------------
 

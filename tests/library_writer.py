@@ -2,12 +2,15 @@
 
     python tests/library_writer.py capture ROOT SUBJECT CAPTURED_AT
     python tests/library_writer.py subject ROOT SUBJECT
+    python tests/library_writer.py remove ROOT SUBJECT [CAPTURE]
+    python tests/library_writer.py edit ROOT SUBJECT DISPLAY_NAME
 
 ``capture`` adds a capture of a small tube avatar to an existing subject; ``subject``
-creates a subject. Environment:
+creates a subject; ``remove`` removes a capture, or the subject without one; ``edit``
+renames a subject. Environment:
 
-    LIBRARY_WRITER_PAUSE_AT   a stage name (avatars.library.CAPTURE_STAGES or
-                              SUBJECT_STAGES): print ``PAUSED <stage>`` there and sleep
+    LIBRARY_WRITER_PAUSE_AT   a stage name (avatars.library.CAPTURE_STAGES,
+                              SUBJECT_STAGES, REMOVE_STAGES, EDIT_STAGES): print ``PAUSED <stage>`` there and sleep
                               until killed (the crash-safety tests SIGKILL it then).
     LIBRARY_WRITER_HOLD       ``<stage>:<seconds>``: sleep that long at that stage, then go
                               on (keeps the lock held so a second writer must wait).
@@ -68,6 +71,12 @@ def main(argv: list[str]) -> int:
         say(f"DONE {capture.id}")
     elif mode == "subject":
         say(f"DONE {lib.add_subject(subject).id}")
+    elif mode == "remove" and len(argv) > 3:
+        say(f"DONE {lib.remove_capture(subject, argv[3]).id}")
+    elif mode == "remove":
+        say(f"DONE {lib.remove_subject(subject).id}")
+    elif mode == "edit":
+        say(f"DONE {lib.update_subject(subject, display_name=argv[3]).id}")
     else:
         raise SystemExit(f"library_writer: unknown mode {mode!r}")
     return 0

@@ -116,3 +116,55 @@ def test_validate_command(glb, tmp_path, capsys):
         pytest.fail("the Khronos validator is not installed (make test installs it)")
     assert main(["validate", str(glb)]) == 0
     assert "0 errors, 0 warnings" in capsys.readouterr().out
+
+
+def test_library_verify_remove_and_edit(tmp_path, glb, capsys, monkeypatch):
+    root = tmp_path / "lib"
+    lib_args = ["--library", str(root)]
+    for date in ("2026-12-01T08:00:00Z", "2026-12-08T08:00:00Z", "2026-12-15T08:00:00Z"):
+        assert main(["library", "add", str(glb), "--subject", "ana", "--date", date, *lib_args]) == 0
+    assert main(["library", "add", str(glb), "--subject", "bo", *lib_args]) == 0
+    capsys.readouterr()
+
+    assert main(["library", "verify", "--parse", *lib_args]) == 0
+    out = capsys.readouterr().out
+    assert "4 captures checked (sha256 and glTF), all sound" in out
+    assert out.count(" ok (1 files") == 4
+
+    lib = Library.open(root)
+    glb_file = lib.capture_path("ana", "2026-12-08T080000Z") / "avatar.glb"
+    data = bytearray(glb_file.read_bytes())
+    data[-10] ^= 0xFF
+    glb_file.write_bytes(bytes(data))
+    assert main(["library", "verify", "ana", "--json", *lib_args]) == 1
+    report = json.loads(capsys.readouterr().out)
+    assert report["damaged"] == 1 and len(report["checked"]) == 3
+    assert "checksum mismatch" in report["checked"][1]["problem"]
+
+    # Nothing is removed without --yes when no one can be asked (stdin is not a terminal).
+    proc = run("library", "remove", "ana", "--capture", "2026-12-08T080000Z", *lib_args)
+    assert proc.returncode == 2 and "nothing removed: add --yes" in proc.stderr
+    assert len(lib.captures("ana")) == 3
+    # At a terminal the question is asked, and anything but y keeps the capture.
+    monkeypatch.setattr(sys.stdin, "isatty", lambda: True)
+    monkeypatch.setattr("builtins.input", lambda prompt: "n")
+    assert main(["library", "remove", "ana", *lib_args]) == 1
+    assert len(lib.captures("ana")) == 3
+    monkeypatch.setattr("builtins.input", lambda prompt: "y")
+    assert main(["library", "remove", "ana", "--capture", "2026-12-08T080000Z", *lib_args]) == 0
+    assert "removed 1 capture of ana: 2026-12-08T080000Z" in capsys.readouterr().out
+    assert [c.id for c in lib.captures("ana")] == ["2026-12-01T080000Z", "2026-12-15T080000Z"]
+    assert main(["library", "verify", *lib_args]) == 0
+
+    assert main(["library", "edit", "ana", "--name", "Ana Lima", "--notes", "knee", *lib_args]) == 0
+    assert lib.subject("ana").display_name == "Ana Lima" and lib.subject("ana").notes == "knee"
+    proc = run("library", "edit", "ana", *lib_args)
+    assert proc.returncode == 2 and "--name and/or --notes" in proc.stderr
+
+    assert main(["library", "remove", "bo", "--yes", *lib_args]) == 0
+    assert "removed subject bo (tube) and its one capture" in capsys.readouterr().out
+    assert [s.id for s in lib.subjects()] == ["ana"]
+    proc = run("library", "remove", "bo", "--yes", *lib_args)
+    assert proc.returncode == 2 and "'bo' is not in the library" in proc.stderr
+    proc = run("library", "remove", "ana", "--capture", "2026-12-08T080000Z", "--yes", *lib_args)
+    assert proc.returncode == 2 and "no capture '2026-12-08T080000Z'" in proc.stderr

@@ -794,3 +794,229 @@ def test_a_compressed_library_stores_new_captures_in_meshopt(tmp_path, capsys):
     assert b"EXT_meshopt_compression" not in plain.read_bytes()[:4096] and lib.load(third).mesh.vertex_count
     with pytest.raises(LibraryError, match="compress: expected None or 'meshopt'"):
         lib.set_compression("zip")
+
+
+# --------------------------------------------------------------------------- removing, editing, checking
+
+
+@pytest.fixture
+def family(alice, tube, tmp_path) -> Library:
+    """alice with three captures (1.8, 1.85, 1.9 m; the middle one with a preview and
+    scans), bob with one."""
+    scans = tmp_path / "scans"
+    scans.mkdir()
+    (scans / "front.ply").write_bytes(b"ply\n" + bytes(range(256)) * 40)
+    alice.add_capture("alice", tube_avatar(height=1.85, meta={}), T0 + timedelta(days=1),
+                      preview=np.zeros((8, 8, 3), np.uint8), scans=scans)
+    alice.add_capture("alice", tube_avatar(height=1.9, meta={}), T0 + timedelta(days=2))
+    alice.add_subject("bob", "Bob B.")
+    alice.add_capture("bob", tube, T0)
+    return alice
+
+
+def _without(snapshot: dict, prefix: str) -> dict:
+    return {k: v for k, v in snapshot.items() if k != prefix and not k.startswith(prefix + "/")}
+
+
+def test_remove_capture_leaves_everything_else_byte_identical(family, tube):
+    lib = family
+    before = stable_tree(lib.root)
+    middle = "2026-12-14T101500Z"
+    (lib.capture_path("alice", middle) / "lod").mkdir()          # a runtime cache in it
+    (lib.capture_path("alice", middle) / "lod" / "x.npz").write_bytes(b"cache")
+    removed = lib.remove_capture("alice", middle)
+    assert removed.id == middle and removed.error is None
+    assert [c.id for c in lib.captures("alice")] == ["2026-12-13T101500Z", "2026-12-15T101500Z"]
+    assert stable_tree(lib.root) == _without(before, f"subjects/alice/captures/{middle}")
+    assert staging_entries(lib) == []                            # its files are gone too
+    rows = lib.timeline("alice")                                 # changes skip the hole
+    assert [r["capture"] for r in rows] == ["2026-12-13T101500Z", "2026-12-15T101500Z"]
+    assert rows[1]["changes"]["height_m"] == pytest.approx(0.1, abs=1e-6)
+
+    lib.remove_capture("alice", "2026-12-15T101500Z")            # the newest: latest falls back
+    assert lib.latest("alice").id == "2026-12-13T101500Z"
+    assert_same_avatar(lib.load(lib.latest("alice")), tube)
+    assert_bob_fine(lib, tube)
+    with pytest.raises(UnknownCapture, match=middle):
+        lib.remove_capture("alice", middle)
+    kept = stable_tree(lib.root)
+    for bad in ("../bob", "2026-12-13T101500Z/../..", ""):
+        with pytest.raises(InvalidCaptureId):
+            lib.remove_capture("alice", bad)
+    with pytest.raises(InvalidSubjectId):
+        lib.remove_capture("../alice", "2026-12-13T101500Z")
+    with pytest.raises(UnknownSubject):
+        lib.remove_capture("carol", "2026-12-13T101500Z")
+    assert stable_tree(lib.root) == kept
+
+
+def test_a_damaged_capture_can_be_removed(two_subjects, tube):
+    lib = two_subjects
+    newest = lib.latest("alice")
+    glb_path(newest).write_bytes(b"garbage")
+    assert lib.captures("alice")[-1].error is not None
+    assert "truncated" in lib.remove_capture("alice", newest.id).error
+    assert [c.id for c in lib.captures("alice")] == ["2026-12-13T101500Z"]
+    assert_bob_fine(lib, tube)
+
+
+def test_remove_subject_erases_every_trace(family, tube):
+    lib = family
+    before = stable_tree(lib.root)
+    removed = lib.remove_subject("alice")
+    assert removed.id == "alice" and removed.display_name == "Alice A."
+    assert [s.id for s in lib.subjects()] == ["bob"]
+    assert stable_tree(lib.root) == _without(before, "subjects/alice")
+    assert staging_entries(lib) == []
+    for path in lib.root.rglob("*"):                             # nothing of her is left
+        assert "alice" not in path.as_posix()
+        if path.is_file():
+            assert b"alice" not in path.read_bytes(), path
+    assert_same_avatar(lib.load(lib.latest("bob")), tube)
+    with pytest.raises(UnknownSubject):
+        lib.remove_subject("alice")
+    with pytest.raises(InvalidSubjectId):
+        lib.remove_subject("..")
+    lib.add_subject("alice")                                     # the id is free again
+    assert lib.captures("alice") == []
+
+
+def test_update_subject_changes_only_what_is_asked(family):
+    lib = family
+    path = lib.root / "subjects" / "alice" / "subject.json"
+    record = json.loads(path.read_text())
+    record["clinic"] = "north"                                   # a field of a later version
+    path.write_text(json.dumps(record))
+    before = stable_tree(lib.root)
+    seen: list[str] = []
+    s = Library.open(lib.root, stage_hook=seen.append).update_subject("alice", display_name="Alice Ø")
+    assert seen == ["edit-locked", "edit-staged", "edit-after-replace"]
+    assert (s.display_name, s.notes, s.created) == ("Alice Ø", "", lib.subject("alice").created)
+    s = lib.update_subject("alice", notes="left knee brace\nsince 2026-11")
+    assert (s.display_name, s.notes) == ("Alice Ø", "left knee brace\nsince 2026-11")
+    after = json.loads(path.read_text())
+    assert after == {**record, "display_name": "Alice Ø", "notes": "left knee brace\nsince 2026-11"}
+    assert _without(stable_tree(lib.root), "subjects/alice/subject.json") == \
+        _without(before, "subjects/alice/subject.json")
+    assert staging_entries(lib) == []
+    for name, problem in [("", "empty"), ("  ", "empty"), ("Al\nice", "control characters"),
+                          ("Al\x1bice", "control characters"), (3, "must be a string")]:
+        with pytest.raises(LibraryError, match=problem):
+            lib.update_subject("alice", display_name=name)
+    with pytest.raises(LibraryError, match="control characters"):
+        lib.update_subject("alice", notes="beep\x07")
+    with pytest.raises(LibraryError, match="control characters"):
+        lib.add_subject("dora", display_name="Do\rra")
+    with pytest.raises(UnknownSubject):
+        lib.update_subject("carol", display_name="Carol")
+    path.write_bytes(b"{oops")
+    with pytest.raises(LibraryError, match="cannot edit.*subject.json.*not valid JSON"):
+        lib.update_subject("alice", display_name="Alice")
+    assert path.read_bytes() == b"{oops"
+
+
+def test_check_reads_back_every_file(family, tube):
+    lib = family
+    checked = lib.check(parse=True)
+    assert [(c.subject_id, c.capture_id, c.problem) for c in checked] == [
+        ("alice", "2026-12-13T101500Z", None), ("alice", "2026-12-14T101500Z", None),
+        ("alice", "2026-12-15T101500Z", None), ("bob", "2026-12-13T101500Z", None)]
+    middle = checked[1]
+    assert middle.files == 3                                     # glb, preview, scans/front.ply
+    assert middle.bytes == sum(p.stat().st_size for p in
+                               lib.capture_path("alice", middle.capture_id).rglob("*")
+                               if p.is_file() and p.name != "capture.json")
+    seen = []
+    assert len(lib.check(["bob"], progress=seen.append)) == 1 and seen[0].subject_id == "bob"
+    with pytest.raises(UnknownSubject):
+        lib.check(["carol"])
+
+    folder = lib.capture_path("alice", "2026-12-14T101500Z")
+    scan = folder / "scans" / "front.ply"
+    data = bytearray(scan.read_bytes())
+    data[100] ^= 1                                               # one flipped bit in a scan
+    scan.write_bytes(bytes(data))
+    problem = lib.check(["alice"])[1].problem
+    assert str(scan) in problem and "checksum mismatch" in problem
+    with pytest.raises(DamagedCapture, match="checksum mismatch"):
+        lib.verify("alice", "2026-12-14T101500Z")
+    scan.write_bytes(bytes(data[:50]))
+    assert f"expected {len(data)} bytes, found 50" in lib.check(["alice"])[1].problem
+    (folder / "preview.png").unlink()                            # checked in name order
+    assert "preview.png: missing" in lib.check(["alice"])[1].problem
+
+    # A glb whose bytes match its record but do not parse: found only by parsing.
+    newest = lib.capture_path("alice", "2026-12-15T101500Z")
+    glb = newest / "avatar.glb"
+    junk = b"glTF" + bytes(glb.stat().st_size - 4)
+    glb.write_bytes(junk)
+    record = json.loads((newest / "capture.json").read_text())
+    record["files"]["avatar.glb"]["sha256"] = hashlib.sha256(junk).hexdigest()
+    record["files"]["../../bob/captures/2026-12-13T101500Z/avatar.glb"] = \
+        record["files"]["avatar.glb"]
+    (newest / "capture.json").write_text(json.dumps(record))
+    assert "records a file outside the capture" in lib.check(["alice"])[2].problem
+    del record["files"]["../../bob/captures/2026-12-13T101500Z/avatar.glb"]
+    (newest / "capture.json").write_text(json.dumps(record))
+    assert lib.check(["alice"])[2].problem is None
+    assert "does not parse as glTF" in lib.check(["alice"], parse=True)[2].problem
+
+    (lib.root / "subjects" / "bob" / "subject.json").write_bytes(b"[]")
+    bob = lib.check(["bob"])
+    assert [(c.capture_id, c.problem is None) for c in bob] == [(None, False),
+                                                                ("2026-12-13T101500Z", True)]
+    assert lib.unfinished_writes() == 0
+    (lib.root / TMP_DIR).mkdir(exist_ok=True)
+    (lib.root / TMP_DIR / "deadbeef").mkdir()
+    assert lib.unfinished_writes() == 1
+
+
+@pytest.mark.parametrize("stage", ["remove-locked", "remove-after-rename"])
+@pytest.mark.parametrize("what", ["capture", "subject"])
+def test_sigkill_during_remove(family, tube, stage, what):
+    lib = family
+    before = stable_tree(lib.root)
+    target = ["alice", "2026-12-14T101500Z"] if what == "capture" else ["alice"]
+    writer = Writer("remove", str(lib.root), *target, LIBRARY_WRITER_PAUSE_AT=stage)
+    writer.wait_for(f"PAUSED {stage}")
+    writer.kill()
+    lib = Library.open(lib.root)
+    gone = "subjects/alice" + ("/captures/2026-12-14T101500Z" if what == "capture" else "")
+    if stage == "remove-locked":                                 # nothing happened
+        assert stable_tree(lib.root) == before and staging_entries(lib) == []
+    else:                                                        # gone, in one step
+        assert stable_tree(lib.root) == _without(before, gone)
+        assert len(staging_entries(lib)) == 1                    # its files, not listed
+        subjects = [s.id for s in lib.subjects()]
+        assert subjects == (["alice", "bob"] if what == "capture" else ["bob"])
+    lib.add_capture("bob", tube, T0 + timedelta(days=9))         # the next writer cleans up
+    assert staging_entries(lib) == []
+    assert_same_avatar(lib.load(lib.latest("bob")), tube)
+
+
+@pytest.mark.parametrize("stage", ["edit-staged", "edit-after-replace"])
+def test_sigkill_during_edit(family, stage):
+    lib = family
+    writer = Writer("edit", str(lib.root), "alice", "Alice New", LIBRARY_WRITER_PAUSE_AT=stage)
+    writer.wait_for(f"PAUSED {stage}")
+    writer.kill()
+    lib = Library.open(lib.root)
+    s = lib.subject("alice")
+    assert s.error is None
+    assert s.display_name == ("Alice A." if stage == "edit-staged" else "Alice New")
+    assert len(lib.captures("alice")) == 3
+
+
+def test_remove_waits_for_a_writer_holding_the_lock(family, tube):
+    lib = family
+    writer = Writer("capture", str(lib.root), "alice", "2026-12-20T08:00:00Z",
+                    LIBRARY_WRITER_HOLD="glb-written:0.5")
+    writer.wait_for("STAGE glb-written")
+    lib.remove_capture("alice", "2026-12-13T101500Z")
+    removed_at = time.time()
+    writer.finish()
+    done_at = next(float(line.split()[2]) for line in writer.seen if line.startswith("STAGE done"))
+    assert done_at <= removed_at
+    assert [c.id for c in lib.captures("alice")] == ["2026-12-14T101500Z", "2026-12-15T101500Z",
+                                                     "2026-12-20T080000Z"]
+    assert all(c.error is None for c in lib.captures("alice"))
