@@ -370,15 +370,33 @@ def cmd_motions_list(args) -> int:
 
 def cmd_motions_import(args) -> int:
     from avatars.animation import load_motion
+    from motions.editing import ClipEdit, edit_clip, parse_trim
 
+    edit = ClipEdit(trim=parse_trim(args.trim) if args.trim else None, mirror=args.mirror,
+                    loop=args.loop, loop_search=args.loop_search, in_place=args.in_place)
     store = _motion_store(args)
-    clips = load_motion(args.file, scale=args.scale, up=args.up, fps=args.fps)
-    names = [args.name] if len(clips) == 1 else [f"{args.name}-{i}" for i in range(len(clips))]
-    for name, clip in zip(names, clips):
+    clips = load_motion(args.file, scale=args.scale, up=args.up, fps=args.fps, store=store)
+    names = _import_names(args.name, store, len(clips), args.force)
+    edited = [edit_clip(clip, edit) for clip in clips]      # every edit checked before any save
+    for name, (clip, report) in zip(names, edited):
         path = store.save(name, clip, overwrite=args.force)
         print(f"imported {args.file} as {name!r}: {clip.frame_count} frames at {clip.fps:g} fps, "
               f"{clip.duration:.2f} s, {clip.skeleton.joint_count} joints -> {path}")
+        if edit.changes_anything:
+            print(f"  {report.summary()}")
     return 0
+
+
+def _import_names(name: str, store, count: int, force: bool) -> list[str]:
+    """The names ``count`` imported clips are stored under; refused before anything is
+    written when one is taken (without ``force``)."""
+    from motions.store import MotionStoreError
+
+    names = [name] if count == 1 else [f"{name}-{i}" for i in range(count)]
+    taken = [n for n in names if n in store]
+    if taken and not force:
+        raise MotionStoreError(f"motion {taken[0]!r} already exists in {store.root} (--force replaces it)")
+    return names
 
 
 def cmd_motions_retarget(args) -> int:
@@ -841,10 +859,18 @@ def build_parser() -> argparse.ArgumentParser:
     s = with_store(msub.add_parser("list", help="default and imported clips"))
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_motions_list)
-    s = with_bvh(with_store(msub.add_parser("import", help="store a BVH/glTF/DeepMimic clip")))
-    s.add_argument("file")
+    s = with_bvh(with_store(msub.add_parser("import", help="store a BVH/glTF/DeepMimic clip, "
+                                            "optionally trimmed, mirrored, looped or in place")))
+    s.add_argument("file", help="a .bvh/.glb/.gltf/.txt file, or a stored or default clip's name")
     s.add_argument("--name", required=True)
     s.add_argument("--force", action="store_true", help="replace a stored clip of that name")
+    s.add_argument("--trim", metavar="START:END", help="keep these seconds (either may be empty: 2.5:)")
+    s.add_argument("--mirror", action="store_true", help="swap left and right")
+    s.add_argument("--loop", action="store_true", help="make a seamless loop, feet kept planted")
+    s.add_argument("--loop-search", type=float, default=0.3, metavar="F",
+                   help="with --loop: the largest fraction of the frames the loop's cut may drop "
+                        "to find frames that match (default 0.3; 0: loop the frames as given)")
+    s.add_argument("--in-place", action="store_true", help="remove the root's ground travel")
     s.set_defaults(func=cmd_motions_import)
     s = with_bvh(with_store(msub.add_parser(
         "retarget", help="put a motion onto a rigged character and write a GLB")))

@@ -58,3 +58,33 @@ def test_motions_bad_input_exit_2(shared_data, tmp_path, capsys, monkeypatch, ar
     assert main([a.format(**fill) for a in args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0]
+
+
+def test_import_edits_a_take_and_a_stored_clip(shared_data, tmp_path, capsys, monkeypatch):
+    from motions.ops import loop_seam_report
+    from motions.store import MotionStore
+
+    monkeypatch.setenv("AVATAR_MOTIONS", str(tmp_path / "motions"))
+    store = MotionStore(tmp_path / "motions")
+    walk = shared_data / "bvh" / "cmu" / "cmu_02_walk.bvh"
+    assert main(["motions", "import", str(walk), "--scale", str(CMU), "--name", "walk02",
+                 "--trim", "0.5:2.5", "--loop", "--in-place"]) == 0
+    out = capsys.readouterr().out
+    assert "looped: seam 38.9 -> 0.00 degrees" in out and "m of travel removed" in out
+    clip = store.load("walk02")
+    assert loop_seam_report(clip).pop.max() < 1e-6
+    assert abs(clip.root_translation[:, [0, 2]] - clip.root_translation[0, [0, 2]]).max() == 0.0
+    # A stored clip's name is a source too: a mirrored copy.
+    assert main(["motions", "import", "walk02", "--name", "walk02-m", "--mirror"]) == 0
+    assert "mirrored" in capsys.readouterr().out
+    assert store.load("walk02-m").frame_count == clip.frame_count
+    # Nothing is written when the edit does not fit or the name is taken.
+    before = sorted(p.name for p in (tmp_path / "motions").iterdir())
+    assert main(["motions", "import", str(walk), "--scale", str(CMU), "--name", "late",
+                 "--trim", "5:"]) == 2
+    assert "beyond the clip's last frame" in capsys.readouterr().err
+    assert main(["motions", "import", "walk02", "--name", "walk02-m"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert main(["motions", "import", "walk02", "--name", "x", "--trim", "2"]) == 2
+    assert "START:END" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "motions").iterdir()) == before
