@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 import pytest
 import trimesh
-from rig_checks import flank_motion
+from rig_checks import flank_motion, shoulder_stretch
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -472,3 +472,8 @@ def test_raising_the_arms_leaves_the_flank_as_makehumans_own_weights_do(mh_root,
     assert ours.mean() <= 1.25 * theirs.mean(), (ours.mean(), theirs.mean())
     assert np.percentile(ours, 95) <= 1.25 * np.percentile(theirs, 95), \
         (np.percentile(ours, 95), np.percentile(theirs, 95))
+    # The flank stays still, and the armpit stretches about as much as with the
+    # artist's weights (edges near the shoulders, 99th percentile: 1.99 vs 1.76 times
+    # their length; 1.78 without the arms' envelope, whose flank moved 0.21 cm).
+    stretch, reference = (np.percentile(shoulder_stretch(a), 99) for a in (avatar, own))
+    assert stretch <= 1.2 * reference, (stretch, reference)

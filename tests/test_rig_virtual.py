@@ -229,18 +229,37 @@ def test_geodesic_weights_hold_the_volume(clips, shared_data, clip_name):
 
 def test_arms_close_to_the_body_rise_without_the_flank(parametric_avatar):
     # The capture pose holds the arms 25 degrees from the body, so the thin upper arm is
-    # nearer than the spine to much of the chest's side. Baseline in the same run: the
-    # nearest bone by the distance to its axis alone (Pinocchio's rule, radius_share 0)
-    # drags the flank 5.3 cm on average when the arms rise into the T-pose; measured to
-    # the limb's surface, 4.0 cm.
+    # nearer than the spine to much of the chest's side, and the arm's weights spread
+    # down the flank. Baselines in the same run: the nearest bone by the distance to
+    # its axis alone (Pinocchio's rule, radius_share 0) drags the flank 5.3 cm on
+    # average when the arms rise into the T-pose; measured to the limb's surface, 4.1 cm;
+    # with the arms' weights fading out between 1 and 2 arm radii from the bone (the
+    # default), 0.4 cm, and the T-pose's volume grows 2.2 % instead of 5.9 %.
     subject = parametric_human(HumanShape(), MeshingSettings(voxel=0.015))
-    axis_only, _ = rig_mesh(subject.vertices, subject.faces,
-                            settings=RigSettings(weights=WeightSettings(radius_share=0.0)))
-    ours, baseline = flank_motion(parametric_avatar), flank_motion(axis_only)
+
+    def rig(**weights):
+        return rig_mesh(subject.vertices, subject.faces, settings=RigSettings(weights=WeightSettings(**weights)))[0]
+
+    axis_only, surface = rig(radius_share=0.0, arm_envelope=None), rig(arm_envelope=None)
+    ours = flank_motion(parametric_avatar)
     assert len(ours) >= 500
-    assert ours.mean() <= 0.85 * baseline.mean(), (ours.mean(), baseline.mean())
+    assert flank_motion(surface).mean() <= 0.85 * flank_motion(axis_only).mean()
+    assert ours.mean() <= 0.2 * flank_motion(surface).mean(), (ours.mean(), flank_motion(surface).mean())
+    assert ours.mean() <= 0.01
+    growth = {name: area_and_volume(*_tposed(a))[1] / area_and_volume(a.mesh.vertices, a.mesh.faces)[1] - 1
+              for name, a in (("ours", parametric_avatar), ("surface", surface))}
+    assert growth["ours"] <= 0.5 * growth["surface"], growth
     # Geodesic binding, likewise: 11.3 cm from the bones' voxels alone, 6.0 cm less half
-    # the limb's radius.
-    geo = {share: flank_motion(rig_mesh(subject.vertices, subject.faces, settings=RigSettings(
-        weights=WeightSettings(method="geodesic", geodesic_radius_share=share)))[0]) for share in (0.0, 0.5)}
+    # the limb's radius, 1.7 cm with the arms' envelope.
+    geo = {share: flank_motion(rig(method="geodesic", geodesic_radius_share=share, arm_envelope=None))
+           for share in (0.0, 0.5)}
     assert geo[0.5].mean() <= 0.7 * geo[0.0].mean(), (geo[0.5].mean(), geo[0.0].mean())
+    enveloped = flank_motion(rig(method="geodesic"))
+    assert enveloped.mean() <= 0.4 * geo[0.5].mean(), (enveloped.mean(), geo[0.5].mean())
+
+
+def _tposed(avatar):
+    from avatars.vrm import vrm_tpose
+
+    posed, _ = vrm_tpose(avatar)
+    return posed.mesh.vertices, posed.mesh.faces

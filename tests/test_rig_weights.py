@@ -18,6 +18,7 @@ from capture.rigging.weights import (
     geodesic_binding,
     geodesic_falloff,
     joint_distances,
+    limb_envelope,
     skeleton_bones,
     top_influences,
 )
@@ -110,6 +111,45 @@ def test_geodesic_binding_does_not_cross_a_gap():
     # Through the volume the torso's bone is at least the way round over the shoulder.
     d_straight, _ = joint_distances(v[inner], bones)
     assert d_straight[:, 0].min() < 0.2
+
+
+def test_limb_envelope_keeps_an_arms_weights_near_its_bone():
+    # The torso-and-arm of the test above with the arm touching the torso along its
+    # length (the capture pose's close arm): heat spreads the arm's weight onto the
+    # torso's side; the envelope takes it back beyond 2 arm radii, and keeps it on the arm.
+    from capture.subjects import marching_tetrahedra
+
+    step = 0.01
+    lo = np.array([-0.25, -0.05, -0.15])
+    g = np.stack(np.meshgrid(*[lo[k] + step * np.arange(n) for k, n in enumerate((50, 115, 31))],
+                             indexing="ij"), axis=-1)
+    q = np.abs(g - [0, 0.5, 0]) - [0.15, 0.5, 0.1]                    # a box: the torso
+    box = np.linalg.norm(np.maximum(q, 0), axis=-1) + np.minimum(q.max(-1), 0)
+    y = np.clip(g[..., 1], 0.2, 1.0)                                  # a capsule: the arm against it
+    arm = np.linalg.norm(g - np.stack([np.full_like(y, 0.19), y, np.zeros_like(y)], -1), axis=-1) - 0.04
+    v, f = marching_tetrahedra(np.minimum(box, arm), lo, step)
+    grid = voxelize(v, f, VoxelSettings(voxel_size=0.01))
+    positions = np.array([[0, 0.1, 0], [0, 1.0, 0], [0.19, 1.0, 0], [0.19, 0.2, 0.0]])
+    bones = skeleton_bones(positions, np.array([-1, 0, 1, 2]))
+    W = bone_heat(v, f, grid, bones)
+    W /= W.sum(1, keepdims=True)
+    enveloped = limb_envelope(W, v, grid, bones, [2], 1.0, 2.0)
+    np.testing.assert_allclose(enveloped.sum(1), 1.0, atol=1e-9)
+    d, _ = joint_distances(v, bones)
+    radius = 0.04
+    far = (d[:, 2] > 2.2 * radius) & (v[:, 1] < 0.9)                # the torso, away from the arm
+    outer = (v[:, 0] > 0.2) & (v[:, 1] > 0.3) & (v[:, 1] < 0.9)      # the arm, away from the torso
+    assert far.sum() > 100 and outer.sum() > 100
+    assert W[far, 2].max() > 0.05                                     # heat had reached the torso
+    assert enveloped[far, 2].max() < 1e-3                              # (smaller shares are left)
+    assert (enveloped[outer, 2] >= 0.97 * W[outer, 2]).all()          # the arm keeps its own
+    # A row that only the enveloped joint weighs keeps its weight.
+    lone = np.zeros((1, 4))
+    lone[0, 2] = 1.0
+    np.testing.assert_array_equal(limb_envelope(lone, np.array([[0.6, 0.5, 0.0]]), grid, bones, [2],
+                                                1.0, 2.0), lone)
+    with pytest.raises(WeightError, match="arm_envelope"):
+        WeightSettings(arm_envelope=(2.0, 1.0))
 
 
 def test_heat_coarse_solve_matches_the_full_solve():

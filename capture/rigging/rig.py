@@ -32,6 +32,8 @@ from .skeleton_fit import NAMES, PARENTS, FitSettings, RigError, SkeletonFit, fi
 from .voxels import VoxelGrid, VoxelSettings, voxelize
 from .weights import WeightSettings, compute_weights, skeleton_bones
 
+#: The joints whose weights ``WeightSettings.arm_envelope`` bounds.
+ARMS = tuple(NAMES.index(n) for n in ("leftUpperArm", "leftLowerArm", "rightUpperArm", "rightLowerArm"))
 
 def frame_rotation(up: str = "y", front: str = "z") -> np.ndarray:
     """The rotation (3, 3) taking the mesh's frame (``up`` axis, facing ``front``) to
@@ -353,7 +355,7 @@ def rig_mesh(mesh, faces=None, *, settings: RigSettings = RigSettings(), meta: d
         grid: VoxelGrid = st.run("voxelize", voxelize, v, f, settings.voxels)
         fit: SkeletonFit = st.run("skeleton", fit_skeleton, grid, settings.fit)
         bones = skeleton_bones(fit.positions, PARENTS, fit.end_points())
-        jt, wt, _ = st.run("weights", compute_weights, v, f, grid, bones, settings.weights)
+        jt, wt, _ = st.run("weights", compute_weights, v, f, grid, bones, settings.weights, None, ARMS)
         avatar = st.run("assemble", _assemble, src, v, f, R, fit, jt, wt, settings, meta)
     finally:
         st.close()

@@ -28,6 +28,10 @@ limbs); each vertex reads the distances of its voxel (the
 nearest inside voxel for vertices outside the volume, so disconnected pieces such as
 buttons, hair or a prop are weighted from the volume too).
 
+For both, the arms' weights then fade out between 1 and 2 arm radii from the arm's
+bones (``WeightSettings.arm_envelope``, :func:`limb_envelope`): a close arm's weights
+otherwise spread down the torso's side, which then follows the arm when it rises.
+
 Both keep the 4 largest influences per vertex, renormalised
 (:func:`avatars.mesh.normalize_weights`).
 """
@@ -93,6 +97,25 @@ class WeightSettings:
         parametric human 11.3 -> 6.0 cm mean (the T-pose's volume +11.7 -> +7.0 %). More
         spreads the broad bones' influence everywhere: MakeHuman's pooled precision
         0.89 with 0, 0.88 with 0.5, 0.85 with 0.7, 0.82 with 1.
+    arm_envelope: (inner, outer): the upper and lower arms' weights fade out (smoothly)
+        from ``inner`` to ``outer`` times the arm's radius at the bone's closest point,
+        measured from the bone, and the rest of the vertex's weight takes their share;
+        None: off. Both methods spread an arm held close to the body onto the torso's
+        side: 8-25 cm below the shoulder the parametric human's flank (arms 25 degrees
+        from the body) carried 0.3-0.45 of the upper arm's weight 7-12 cm from its axis,
+        and raising the arms into the T-pose dragged it 4.1 cm on average (9.5 cm
+        p95), and the T-pose's volume grew 5.9 %: the torso flared out under the arms.
+        With (1.0, 2.0): 0.44 cm (4.0 p95) and +2.2 %; geodesic binding 6.0 -> 1.7 cm;
+        on ada scanned by the simulated Kinect 4.3 -> 0.6 cm and +8.0 -> +3.5 %.
+        On MakeHuman the flank moved 0.21 -> 0.01 cm (its artist's weights: 0.30), and
+        its influence sets match better (precision / recall per vertex 0.925 / 0.947 ->
+        0.950 / 0.946, pooled 0.879 / 0.899 -> 0.914 / 0.896). The price is paid in
+        the armpit, which stretches instead: the 99th percentile of edges within 15 cm
+        of a shoulder grows 1.78 -> 1.99 times its length on MakeHuman (its artist's
+        weights: 1.76) and 1.95 -> 3.49 on the parametric human, whose arm is 25
+        degrees from the torso (2.36 -> 3.43 on ada). A wider band trades back:
+        (1.0, 2.5) 1.13 cm and 2.86, (1.0, 3.0) 1.70 cm and 2.56. It costs 15 ms at
+        13K vertices, 0.11 s at 214K.
     """
 
     method: str = "heat"
@@ -104,12 +127,18 @@ class WeightSettings:
     min_weight: float = 0.01
     radius_share: float = 1.0
     geodesic_radius_share: float = 0.5
+    arm_envelope: tuple[float, float] | None = (1.0, 2.0)
 
     def __post_init__(self):
         if self.method not in ("heat", "geodesic"):
             raise WeightError(f"weights method must be 'heat' or 'geodesic', got {self.method!r}")
         if not 0 <= self.falloff <= 1:
             raise WeightError(f"falloff must lie in [0, 1], got {self.falloff}")
+        if self.arm_envelope is not None:
+            inner, outer = self.arm_envelope
+            if not (np.isfinite(inner) and np.isfinite(outer) and 0 < inner < outer):
+                raise WeightError(f"arm_envelope: expected (inner, outer) radii with 0 < inner < outer, "
+                                  f"got {self.arm_envelope!r}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -427,6 +456,40 @@ def geodesic_binding(vertices: np.ndarray, grid: VoxelGrid, bones: Bones,
 # --------------------------------------------------------------------------- both
 
 
+def limb_envelope(W: np.ndarray, vertices: np.ndarray, grid: VoxelGrid, bones: Bones, joints,
+                  inner: float, outer: float, chunk: int = 65536) -> np.ndarray:
+    """(V, J) weights, rows summing to 1, where the weights of ``joints`` fade out with the
+    distance from their bones: kept within ``inner`` times the limb's radius at the
+    bone's closest point (the volume's city-block distance field there, at least one
+    voxel), smoothly down to 0 at ``outer`` times it; the vertex's other joints take
+    their share. A row left with no weight keeps its original weights (a piece that
+    only the limb reaches)."""
+    W = np.asarray(W, np.float64)
+    W = W / np.maximum(W.sum(1, keepdims=True), 1e-300)
+    joints = np.asarray(list(joints), np.int64)
+    if not len(joints):
+        return W
+    seg = np.isin(bones.joint, joints)
+    remap = {int(j): k for k, j in enumerate(joints)}
+    sub = Bones(bones.start[seg], bones.end[seg], np.array([remap[int(j)] for j in bones.joint[seg]]),
+                len(joints))
+    radius = _city_block_radius(grid)
+    # Only rows the limb weighs (the arm, the torso beside it); shares under 1e-3 are
+    # left as they are (top_influences drops those under min_weight anyway).
+    rows = np.flatnonzero(W[:, joints].max(1) > 1e-3)
+    v = np.asarray(vertices, np.float64)[rows]
+    out = W.copy()
+    for s0 in range(0, len(v), chunk):                   # bounded (n, k, 3) temporaries
+        dist, close = joint_distances(v[s0:s0 + chunk], sub)
+        r = np.maximum(_limb_radius(grid, close, radius), grid.size)
+        t = np.clip((outer - dist / r) / (outer - inner), 0.0, 1.0)
+        at = rows[s0:s0 + chunk]
+        out[np.ix_(at, joints)] *= t * t * (3.0 - 2.0 * t)               # smoothstep
+    empty = out.sum(1) <= 1e-9
+    out[empty] = W[empty]
+    return out / out.sum(1, keepdims=True)
+
+
 def top_influences(W: np.ndarray, min_weight: float = 0.0):
     """The 4 largest influences of each row of (V, J) weights, renormalised:
     (joints (V, 4) uint16, weights (V, 4) float32)."""
@@ -448,9 +511,13 @@ def top_influences(W: np.ndarray, min_weight: float = 0.0):
 
 
 def compute_weights(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid, bones: Bones,
-                    settings: WeightSettings = WeightSettings(), graph: VoxelGraph | None = None):
+                    settings: WeightSettings = WeightSettings(), graph: VoxelGraph | None = None,
+                    arms=()):
     """Skinning influences of every mesh vertex: (joints (V, 4) uint16, weights (V, 4)
-    float32 summing to 1) and the dense (V, J) weights before truncation."""
+    float32 summing to 1) and the dense (V, J) weights before truncation.
+
+    arms: the indices of the upper and lower arm joints, whose weights
+        ``settings.arm_envelope`` bounds (:func:`limb_envelope`); empty: none."""
     v = np.asarray(vertices, np.float64)
     if settings.method == "heat":
         W = bone_heat(v, faces, grid, bones, settings)
@@ -461,5 +528,7 @@ def compute_weights(vertices: np.ndarray, faces: np.ndarray, grid: VoxelGrid, bo
             W[empty, np.argmin(dist, 1)] = 1.0
     else:
         W = geodesic_binding(v, grid, bones, settings, graph)
+    if settings.arm_envelope is not None and len(arms):
+        W = limb_envelope(W, v, grid, bones, arms, *settings.arm_envelope)
     jt, wt = top_influences(W, settings.min_weight)
     return jt, wt, W
