@@ -131,7 +131,7 @@ def cmd_library_show(args) -> int:
 
 
 def cmd_library_timeline(args) -> int:
-    from avatars.timeline import format_table, timeline_report, write_html, write_plot
+    from avatars.timeline import format_table, timeline_report, write_csv, write_html, write_plot
 
     report = timeline_report(_library(args), args.subject)
     if args.json and args.trends:
@@ -148,6 +148,8 @@ def cmd_library_timeline(args) -> int:
         print(f"wrote plot {write_plot(report, args.plot)}", file=out)
     if args.html:
         print(f"wrote page {write_html(report, args.html)}", file=out)
+    if args.csv:
+        print(f"wrote table {write_csv(report, args.csv)}", file=out)
     return 0
 
 
@@ -709,6 +711,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--plot", metavar="OUT.png", help="write a matplotlib plot of the timeline")
     s.add_argument("--html", metavar="OUT.html", help="write a self-contained page: previews, "
                    "plot and table")
+    s.add_argument("--csv", metavar="OUT.csv", help="write one row per capture: every figure in SI "
+                   "units, then its change, for a spreadsheet")
     s.add_argument("--trends", action="store_true", help="with --json: an object of the captures "
                    "and each measurement's trend (rate, 95%% interval, scatter)")
     s.set_defaults(func=cmd_library_timeline)

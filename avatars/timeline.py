@@ -15,6 +15,8 @@ Three renderings of a report:
   backend change).
 - :func:`write_html`: one self-contained page: the previews side by side, the plot and
   the table of values and changes, images embedded as base64 data URIs.
+- :func:`write_csv`: one row per capture for a spreadsheet or a statistics package:
+  every figure in SI units at full precision, then its change (``change.<key>``).
 
 All figures are SI in the report and its JSON (metres, m², m³); the renderings show
 volume in litres and length changes in millimetres.
@@ -23,6 +25,7 @@ volume in litres and length changes in millimetres.
 from __future__ import annotations
 
 import base64
+import csv
 import html
 import io
 import math
@@ -603,4 +606,35 @@ def write_html(report: TimelineReport, path, plot: bool = True) -> Path:
     the page can be mailed or moved on its own. Returns the path."""
     path = Path(path)
     write_bytes(path, html_page(report, plot=plot).encode("utf-8"))
+    return path
+
+
+# --------------------------------------------------------------------------- csv
+
+
+def csv_text(report: TimelineReport) -> str:
+    """The timeline as CSV (RFC 4180, comma-separated, a header row): ``subject``,
+    ``capture``, ``captured_at`` (ISO UTC), ``error``, every key of the report in SI
+    units (metres, m², m³; bone lengths as ``bone_lengths_m.<joint>``), then
+    ``change.<key>`` for each. A missing figure, a damaged capture's values and the
+    first capture's changes are empty cells; numbers are written in full (``repr``)."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\r\n")
+    writer.writerow(["subject", "capture", "captured_at", "error", *report.keys,
+                     *(f"change.{k}" for k in report.keys)])
+
+    def cell(x) -> str:
+        return "" if x is None else repr(float(x))
+
+    for r in report.rows:
+        writer.writerow([report.subject_id, r.capture, _iso(r.captured_at), r.error or "",
+                         *(cell(r.values.get(k)) for k in report.keys),
+                         *(cell(r.changes.get(k)) for k in report.keys)])
+    return out.getvalue()
+
+
+def write_csv(report: TimelineReport, path) -> Path:
+    """Write :func:`csv_text` to ``path`` (UTF-8, atomically). Returns the path."""
+    path = Path(path)
+    write_bytes(path, csv_text(report).encode("utf-8"))
     return path

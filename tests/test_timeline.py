@@ -25,7 +25,15 @@ from avatars import Avatar, SkinnedMesh
 from avatars.library import AVATAR_FILE, Library
 from avatars.measurements import SECTION_KEYS, body_measurements, horizontal_section, measure
 from avatars.synthetic import tube_avatar
-from avatars.timeline import BONE_PREFIX, format_table, html_page, timeline_report, write_html, write_plot
+from avatars.timeline import (
+    BONE_PREFIX,
+    format_table,
+    html_page,
+    timeline_report,
+    write_csv,
+    write_html,
+    write_plot,
+)
 from motions import Skeleton
 from motions.humanoid import CANONICAL_BONES
 
@@ -367,6 +375,29 @@ def test_cli_prints_changes_and_writes_plot_and_page(library, tmp_path, capsys):
     rc = main(["library", "timeline", "ana", "--library", str(library.root), "--json"])
     doc = json.loads(capsys.readouterr().out)
     assert rc == 0 and [c["capture"] for c in doc] == [r.capture for r in timeline_report(library, "ana").rows]
+
+
+def test_csv_reads_back_as_the_report(library, report, tmp_path, capsys):
+    import csv
+
+    path = write_csv(report, tmp_path / "t.csv")
+    with open(path, newline="", encoding="utf-8") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["capture"] for r in rows] == [r.capture for r in report.rows]
+    assert list(rows[0])[:4] == ["subject", "capture", "captured_at", "error"]
+    assert set(rows[0]) == {"subject", "capture", "captured_at", "error", *report.keys,
+                            *(f"change.{k}" for k in report.keys)}
+    for got, row in zip(rows, report.rows):
+        assert got["subject"] == "ana" and got["captured_at"] == row.to_json()["captured_at"]
+        for key in report.keys:
+            for cell, value in ((got[key], row.values.get(key)), (got[f"change.{key}"], row.changes.get(key))):
+                assert (cell == "") if value is None else (float(cell) == value), (key, cell, value)
+    damaged = rows[2]
+    assert "truncated" in damaged["error"] and damaged["height_m"] == ""
+    assert rows[0]["change.height_m"] == "" and float(rows[3]["change.inseam_m"]) > 0.011
+    rc = main(["library", "timeline", "ana", "--library", str(library.root), "--csv", str(tmp_path / "c.csv")])
+    assert rc == 0 and f"wrote table {tmp_path / 'c.csv'}" in capsys.readouterr().out
+    assert (tmp_path / "c.csv").read_bytes() == path.read_bytes()
 
 
 def test_cli_unknown_subject(library, capsys):
