@@ -198,6 +198,35 @@ def cmd_library_verify(args) -> int:
     return 1 if bad else 0
 
 
+def cmd_library_import(args) -> int:
+    from avatars.library import Library
+
+    source = Library.open(Path(args.source))
+    lib = _library(args, create=True)
+
+    def say(item) -> None:
+        if args.json:
+            return
+        where = f"{item.subject_id}/{item.source_id}"
+        said = {"copied": "copied", "identical": "already here",
+                "renamed": f"copied as {item.capture_id} (its id was taken by another capture)",
+                "damaged": f"NOT COPIED, damaged: {item.problem}",
+                "refused": f"NOT COPIED: {item.problem}"}[item.status]
+        print(f"  {where:<44} {said}")
+
+    items = lib.import_from(source, args.subjects or None, progress=say)
+    counts = {k: sum(i.status == k for i in items) for k in ("copied", "renamed", "identical", "damaged",
+                                                             "refused")}
+    if args.json:
+        _print_json({"library": str(lib.root), "source": str(source.root),
+                     "captures": [i.to_json() for i in items], **counts})
+    else:
+        print(f"imported into {lib.root} from {source.root}: {counts['copied'] + counts['renamed']} "
+              f"captures copied ({counts['renamed']} under a new id), {counts['identical']} already "
+              f"there, {counts['damaged'] + counts['refused']} not copied")
+    return 1 if counts["damaged"] or counts["refused"] else 0
+
+
 def cmd_library_remove(args) -> int:
     lib = _library(args)
     subject = lib.subject(args.subject)
@@ -742,6 +771,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("subjects", nargs="*", metavar="SUBJECT", help="only these subjects (default all)")
     s.add_argument("--parse", action="store_true", help="also read each avatar.glb as glTF")
     s.set_defaults(func=cmd_library_verify)
+    s = with_lib(lsub.add_parser("import", help="copy the captures of another library into this one "
+                                                "(verified byte for byte; ones already here are skipped)"))
+    s.add_argument("source", help="the other library's folder")
+    s.add_argument("subjects", nargs="*", metavar="SUBJECT", help="only these subjects (default all)")
+    s.set_defaults(func=cmd_library_import)
     s = with_lib(lsub.add_parser("remove", help="remove captures of a subject, or the subject with "
                                                 "all its captures (asks first; --yes to skip)"))
     s.add_argument("subject")

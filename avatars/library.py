@@ -26,6 +26,9 @@ Reading is tolerant: a damaged ``subject.json`` or ``capture.json`` yields an en
 checks ``avatar.glb`` against the size and sha256 recorded in ``capture.json`` before
 parsing it and raises :class:`DamagedCapture` naming the file and the problem.
 
+Importing another library's captures (:meth:`Library.import_from`) copies each one as
+it is, checked against its recorded sha256, and renames it into place the same way.
+
 Removing is atomic too: a capture or a subject leaves the listing in one rename (into
 ``.tmp/``, under the lock) and its files are deleted after; a crash in between leaves
 them in ``.tmp`` for the next writer to delete. Nothing else removes anything: adding,
@@ -93,6 +96,8 @@ SUBJECT_STAGES = ("subject-locked", "subject-staged", "subject-after-rename")
 #: :meth:`Library.update_subject` at which ``stage_hook`` is called (test-only, as above).
 REMOVE_STAGES = ("remove-locked", "remove-after-rename", "remove-done")
 EDIT_STAGES = ("edit-locked", "edit-staged", "edit-after-replace")
+#: The points of :meth:`Library.import_from` (per capture copied) for ``stage_hook``.
+IMPORT_STAGES = ("import-locked", "import-staged", "import-after-rename")
 
 #: Keys of ``Avatar.meta`` that the library sets: in avatar.glb and in loaded avatars they
 #: name the capture (``subject``, ``capture``, ``captured_at``).
@@ -212,6 +217,30 @@ class Checked:
     def to_json(self) -> dict:
         return {"subject": self.subject_id, "capture": self.capture_id,
                 "problem": self.problem, "files": self.files, "bytes": self.bytes}
+
+
+@dataclass(frozen=True)
+class Imported:
+    """What :meth:`Library.import_from` did with one capture of the other library.
+
+    status: "copied" (under the same id), "renamed" (the id was taken here by a
+        different capture: copied under ``capture_id``), "identical" (already here with
+        the same files: nothing written), "damaged" (it failed verification in the other
+        library: not copied) or "refused" (its skeleton differs from the subject's
+        captures here: not copied).
+    capture_id: its id here (None when not copied and not already here).
+    problem: why it was not copied, else None.
+    """
+
+    subject_id: str
+    source_id: str
+    status: str
+    capture_id: str | None = None
+    problem: str | None = None
+
+    def to_json(self) -> dict:
+        return {"subject": self.subject_id, "source": self.source_id, "status": self.status,
+                "capture": self.capture_id, "problem": self.problem}
 
 
 # --------------------------------------------------------------------------- helpers
@@ -834,12 +863,24 @@ class Library:
         """Stage the capture's files, fsync them, rename the folder into place (under
         the lock). A Python error on the way removes the staging folder; a crash leaves
         it for the next writer to remove."""
+        def fill(staging: Path) -> None:
+            self._stage("staging-created")
+            self._stage_files(staging, avatar, record, preview_png, scans_dir, clips)
+
+        self._place_capture(subject_id, capture_id, fill, "before-rename", "after-rename")
+        self._stage("done")
+
+    def _place_capture(self, subject_id: str, capture_id: str, fill: Callable[[Path], None],
+                       ready: str, placed: str) -> None:
+        """``fill`` a new staging folder, then rename it into place as the capture
+        (with the lock held), passing the stages ``ready`` and ``placed``. A Python
+        error on the way (disk full, a bad avatar) removes the staging folder; a crash
+        leaves it for the next writer to remove."""
         staging = self._new_staging()
         renamed = False
         try:
-            self._stage("staging-created")
-            self._stage_files(staging, avatar, record, preview_png, scans_dir, clips)
-            self._stage("before-rename")
+            fill(staging)
+            self._stage(ready)
             captures_dir = self.subject_path(subject_id) / CAPTURES_DIR
             if not captures_dir.is_dir():
                 captures_dir.mkdir()
@@ -847,11 +888,10 @@ class Library:
             os.rename(staging, captures_dir / capture_id)
             renamed = True
         finally:
-            if not renamed:  # a Python error (disk full, bad avatar): leave nothing behind
+            if not renamed:
                 shutil.rmtree(staging, ignore_errors=True)
-        self._stage("after-rename")
+        self._stage(placed)
         _fsync_dir(captures_dir)
-        self._stage("done")
 
     def _stage_files(self, staging: Path, avatar: Avatar, record: dict,
                      preview_png: bytes | None, scans_dir: Path | None, clips=()) -> None:
@@ -873,6 +913,94 @@ class Library:
         _write_file(staging / CAPTURE_FILE, _json_bytes(record, CAPTURE_FILE))
         self._stage("capture-json-written")
         _fsync_dir(staging)
+
+    def import_from(self, other: Library, subject_ids=None,
+                    progress: Callable[[Imported], None] | None = None) -> list[Imported]:
+        """Copy the captures of ``other`` (of ``subject_ids``, default every subject) into
+        this library: two capture stations' libraries merged, or a backup restored.
+
+        A capture is copied as it is (its files byte for byte, checked against the
+        sha256 its capture.json records as they are copied; capture.json gains
+        ``imported_from``), atomically like :meth:`add_capture`. A subject new here is
+        created with its display name and notes. Captures already here with the same
+        files are skipped; a different capture under the same id is copied under the
+        next free id (``-1``, ...); a damaged capture, or one whose skeleton differs
+        from the subject's captures here, is not copied. Nothing here is changed but
+        what is added. Returns one :class:`Imported` per capture, ``progress`` is called
+        with each. LibraryError when ``other`` is this library; UnknownSubject for an id
+        not in ``other``."""
+        if not isinstance(other, Library):
+            raise LibraryError(f"import: expected a Library, got {type(other).__name__}")
+        if other.root.resolve() == self.root.resolve():
+            raise LibraryError(f"import: {str(other.root)!r} is this library")
+        ids = [s.id for s in other.subjects()] if subject_ids is None else list(subject_ids)
+        for subject_id in ids:
+            other._existing_subject(subject_id)
+        out: list[Imported] = []
+        for subject_id in ids:
+            source = other._read_subject(subject_id)
+            if not self.subject_path(subject_id).is_dir():
+                try:
+                    self.add_subject(subject_id, source.display_name, source.notes)
+                except SubjectExists:       # another writer made it meanwhile
+                    pass
+            for capture in other.captures(subject_id):
+                item = self._import_capture(other, capture)
+                out.append(item)
+                if progress is not None:
+                    progress(item)
+        return out
+
+    def _import_capture(self, other: Library, capture: Capture) -> Imported:
+        subject_id = capture.subject_id
+        problem = capture.error or other._check_capture(capture, parse=False).problem
+        if problem is not None:
+            return Imported(subject_id, capture.id, "damaged", problem=problem)
+        with self._lock():
+            self._stage("import-locked")
+            self._clean_staging()
+            for mine in self.captures(subject_id):       # already here, maybe renamed
+                if mine.error is None and mine.captured_at == capture.captured_at \
+                        and mine.files == capture.files:
+                    return Imported(subject_id, capture.id, "identical", mine.id)
+            try:
+                self._check_topology(subject_id, _topology_only(capture.skeleton))
+            except TopologyMismatch as exc:
+                return Imported(subject_id, capture.id, "refused", problem=str(exc))
+            except (ValueError, TypeError, KeyError) as exc:
+                return Imported(subject_id, capture.id, "refused",
+                                problem=f"capture {subject_id}/{capture.id}: its skeleton record is "
+                                        f"malformed ({exc})")
+            taken = (self.subject_path(subject_id) / CAPTURES_DIR / capture.id).exists()
+            capture_id = self._free_capture_id(subject_id, capture.captured_at) if taken else capture.id
+            record = _read_json(capture.path / CAPTURE_FILE)
+            record["id"] = capture_id
+            record["imported_from"] = {"library": str(other.root), "capture": capture.id,
+                                       "at": _iso(_now())}
+            try:
+                self._copy_capture(capture, capture_id, record)
+            except DamagedCapture as exc:
+                return Imported(subject_id, capture.id, "damaged", problem=str(exc))
+        status = "copied" if capture_id == capture.id else "renamed"
+        return Imported(subject_id, capture.id, status, capture_id)
+
+    def _copy_capture(self, capture: Capture, capture_id: str, record: dict) -> None:
+        """Stage ``capture``'s recorded files and ``record`` as capture.json, then rename
+        into place as ``capture_id`` (with the lock held)."""
+        def fill(staging: Path) -> None:
+            for rel, expected in sorted(capture.files.items()):
+                target = staging / rel
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(capture.path / rel, target)
+                found = _hash_file(target, sync=True)
+                if found != {"bytes": expected["bytes"], "sha256": expected["sha256"]}:
+                    raise DamagedCapture(f"capture {capture.subject_id}/{capture.id}: {capture.path / rel} "
+                                         f"changed while it was copied")
+            _write_file(staging / CAPTURE_FILE, _json_bytes(record, CAPTURE_FILE))
+            for folder, _dirs, _names in os.walk(staging):
+                _fsync_dir(Path(folder))
+
+        self._place_capture(capture.subject_id, capture_id, fill, "import-staged", "import-after-rename")
 
     @staticmethod
     def _scans_source(scans) -> Path:

@@ -4,13 +4,15 @@
     python tests/library_writer.py subject ROOT SUBJECT
     python tests/library_writer.py remove ROOT SUBJECT [CAPTURE]
     python tests/library_writer.py edit ROOT SUBJECT DISPLAY_NAME
+    python tests/library_writer.py import ROOT OTHER_ROOT
 
 ``capture`` adds a capture of a small tube avatar to an existing subject; ``subject``
 creates a subject; ``remove`` removes a capture, or the subject without one; ``edit``
-renames a subject. Environment:
+renames a subject; ``import`` copies another library's captures. Environment:
 
     LIBRARY_WRITER_PAUSE_AT   a stage name (avatars.library.CAPTURE_STAGES,
-                              SUBJECT_STAGES, REMOVE_STAGES, EDIT_STAGES): print ``PAUSED <stage>`` there and sleep
+                              SUBJECT_STAGES, REMOVE_STAGES, EDIT_STAGES,
+                              IMPORT_STAGES): print ``PAUSED <stage>`` there and sleep
                               until killed (the crash-safety tests SIGKILL it then).
     LIBRARY_WRITER_HOLD       ``<stage>:<seconds>``: sleep that long at that stage, then go
                               on (keeps the lock held so a second writer must wait).
@@ -75,6 +77,9 @@ def main(argv: list[str]) -> int:
         say(f"DONE {lib.remove_capture(subject, argv[3]).id}")
     elif mode == "remove":
         say(f"DONE {lib.remove_subject(subject).id}")
+    elif mode == "import":
+        done = lib.import_from(Library.open(subject))
+        say(f"DONE {len(done)}")
     elif mode == "edit":
         say(f"DONE {lib.update_subject(subject, display_name=argv[3]).id}")
     else:

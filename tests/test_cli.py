@@ -168,3 +168,21 @@ def test_library_verify_remove_and_edit(tmp_path, glb, capsys, monkeypatch):
     assert proc.returncode == 2 and "'bo' is not in the library" in proc.stderr
     proc = run("library", "remove", "ana", "--capture", "2026-12-08T080000Z", "--yes", *lib_args)
     assert proc.returncode == 2 and "no capture '2026-12-08T080000Z'" in proc.stderr
+
+
+def test_library_import(tmp_path, glb, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    for date in ("2026-12-01T08:00:00Z", "2026-12-08T08:00:00Z"):
+        assert main(["library", "add", str(glb), "--subject", "ana", "--date", date, "--library", str(a)]) == 0
+    assert main(["library", "add", str(glb), "--subject", "bo", "--library", str(a)]) == 0
+    capsys.readouterr()
+    assert main(["library", "import", str(a), "ana", "--library", str(b)]) == 0
+    out = capsys.readouterr().out
+    assert "2 captures copied (0 under a new id), 0 already there, 0 not copied" in out
+    assert [s.id for s in Library.open(b).subjects()] == ["ana"]
+    assert main(["library", "import", str(a), "--library", str(b), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert [c["status"] for c in doc["captures"]] == ["identical", "identical", "copied"]
+    assert doc["copied"] == 1 and doc["identical"] == 2
+    proc = run("library", "import", str(tmp_path / "nowhere"), "--library", str(b))
+    assert proc.returncode == 2 and "does not exist" in proc.stderr

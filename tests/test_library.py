@@ -1020,3 +1020,88 @@ def test_remove_waits_for_a_writer_holding_the_lock(family, tube):
     assert [c.id for c in lib.captures("alice")] == ["2026-12-14T101500Z", "2026-12-15T101500Z",
                                                      "2026-12-20T080000Z"]
     assert all(c.error is None for c in lib.captures("alice"))
+
+
+# --------------------------------------------------------------------------- importing another library
+
+
+def test_import_merges_another_library_byte_for_byte(family, tube, tmp_path):
+    src = family
+    dst = Library.open(tmp_path / "station-b", create=True)
+    dst.add_subject("bob", "Bob from B")
+    dst.add_capture("bob", tube_avatar(height=1.7, meta={}), T0)       # the same second as src's bob
+    before = stable_tree(dst.root)
+    seen = []
+    done = dst.import_from(src, progress=seen.append)
+    assert seen == done
+    assert [(i.subject_id, i.source_id, i.status, i.capture_id) for i in done] == [
+        ("alice", "2026-12-13T101500Z", "copied", "2026-12-13T101500Z"),
+        ("alice", "2026-12-14T101500Z", "copied", "2026-12-14T101500Z"),
+        ("alice", "2026-12-15T101500Z", "copied", "2026-12-15T101500Z"),
+        ("bob", "2026-12-13T101500Z", "renamed", "2026-12-13T101500Z-1")]
+    after = stable_tree(dst.root)
+    assert {k: v for k, v in after.items() if k in before} == before       # nothing here changed
+    assert dst.subject("alice").display_name == "Alice A." and dst.subject("bob").display_name == "Bob from B"
+    for item in done:                                                   # every file as it was
+        mine, theirs = dst.capture(item.subject_id, item.capture_id), src.capture(item.subject_id, item.source_id)
+        assert mine.files == theirs.files and mine.captured_at == theirs.captured_at
+        for rel in theirs.files:
+            assert (mine.path / rel).read_bytes() == (theirs.path / rel).read_bytes()
+        record = json.loads((mine.path / "capture.json").read_text())
+        assert record["imported_from"]["capture"] == item.source_id
+        assert record["imported_from"]["library"] == str(src.root)
+        assert_same_avatar(dst.load(mine), src.load(theirs))
+        assert dst.load(mine).meta["capture"] == item.capture_id
+    assert all(c.problem is None for c in dst.check(parse=True))
+    assert [r["capture"] for r in dst.timeline("alice")] == [r["capture"] for r in src.timeline("alice")]
+    assert staging_entries(dst) == []
+
+    # Again: nothing is copied twice, renamed ones included; a new capture is.
+    src.add_capture("alice", tube, T0 + timedelta(days=30))
+    again = dst.import_from(src)
+    assert [(i.status, i.capture_id) for i in again] == [
+        ("identical", "2026-12-13T101500Z"), ("identical", "2026-12-14T101500Z"),
+        ("identical", "2026-12-15T101500Z"), ("copied", "2027-01-12T101500Z"),
+        ("identical", "2026-12-13T101500Z-1")]
+    assert len(dst.captures("bob")) == 2
+    with pytest.raises(LibraryError, match="is this library"):
+        dst.import_from(Library.open(dst.root))
+    with pytest.raises(UnknownSubject):
+        dst.import_from(src, ["carol"])
+
+
+def test_import_leaves_out_damaged_and_mismatched_captures(family, tube, tmp_path):
+    src = family
+    glb = glb_path(src.capture("alice", "2026-12-14T101500Z"))
+    data = bytearray(glb.read_bytes())
+    data[-5] ^= 1                                                      # same size, one bit off
+    glb.write_bytes(bytes(data))
+    dst = Library.open(tmp_path / "b", create=True)
+    dst.add_subject("bob")
+    dst.add_capture("bob", renamed_joint(tube, 1, "elsewhere"), T0 - timedelta(days=3))
+    before = stable_tree(dst.root)
+    done = {(i.subject_id, i.source_id): i for i in dst.import_from(src)}
+    damaged = done[("alice", "2026-12-14T101500Z")]
+    assert damaged.status == "damaged" and "checksum mismatch" in damaged.problem
+    refused = done[("bob", "2026-12-13T101500Z")]
+    assert refused.status == "refused" and "differs" in refused.problem
+    assert [c.id for c in dst.captures("alice")] == ["2026-12-13T101500Z", "2026-12-15T101500Z"]
+    assert [c.id for c in dst.captures("bob")] == ["2026-12-10T101500Z"]
+    assert {k: v for k, v in stable_tree(dst.root).items() if k.startswith("subjects/bob")} == \
+        {k: v for k, v in before.items() if k.startswith("subjects/bob")}
+    assert staging_entries(dst) == []
+
+
+@pytest.mark.parametrize("stage", ["import-staged", "import-after-rename"])
+def test_sigkill_during_import(family, tube, tmp_path, stage):
+    dst = Library.open(tmp_path / "b", create=True)
+    writer = Writer("import", str(dst.root), str(family.root), LIBRARY_WRITER_PAUSE_AT=stage)
+    writer.wait_for(f"PAUSED {stage}")
+    writer.kill()
+    dst = Library.open(dst.root)
+    listed = dst.captures("alice")                                     # the subject came first
+    assert [c.id for c in listed] == (["2026-12-13T101500Z"] if stage == "import-after-rename" else [])
+    assert all(c.error is None for c in listed)
+    done = dst.import_from(family)                                     # a rerun finishes the job
+    assert [i.status for i in done] == (["identical"] if listed else []) + ["copied"] * (4 - len(listed))
+    assert staging_entries(dst) == [] and all(c.problem is None for c in dst.check())
