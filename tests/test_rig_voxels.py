@@ -144,3 +144,18 @@ def test_voxel_graph_geodesics():
     assert d[far] == pytest.approx(0.9)
     with pytest.raises(ValueError, match="border"):
         VoxelGraph(np.ones((3, 3, 3), bool), np.zeros(3), 0.1)
+
+
+def test_voxel_graph_is_symmetric_so_directed_search_is_exact():
+    # geodesic() searches the graph as directed (scipy would otherwise transpose it on
+    # every call); on a symmetric graph that is the undirected distance.
+    from scipy.sparse import csgraph
+
+    rng = np.random.default_rng(4)
+    solid = np.zeros((14, 12, 10), bool)
+    solid[1:-1, 1:-1, 1:-1] = rng.random((12, 10, 8)) < 0.7
+    g = VoxelGraph(solid, np.zeros(3), 0.01)
+    assert abs(g.graph - g.graph.T).max() == 0
+    sources = rng.choice(len(g), 5, replace=False)
+    expected = csgraph.dijkstra(g.graph, directed=False, indices=sources, min_only=True, limit=0.05)
+    np.testing.assert_array_equal(g.geodesic(sources, limit=0.05), expected)

@@ -65,5 +65,8 @@ class VoxelGraph:
         """(N,) metres along the volume from the nearest of ``sources`` (node indices);
         inf where unreachable (or beyond ``limit``)."""
         src = np.atleast_1d(np.asarray(sources, np.int64))
-        return csgraph.dijkstra(self.graph, directed=False, indices=src, min_only=True,
+        # The graph is symmetric, so the directed search gives the undirected distances;
+        # asked for undirected ones scipy would first build the transpose (a CSC -> CSR
+        # conversion of every edge) on each call: 22 searches took 0.52 s instead of 0.21.
+        return csgraph.dijkstra(self.graph, directed=True, indices=src, min_only=True,
                                 limit=limit)
