@@ -370,11 +370,16 @@ def _say_baked(bake) -> None:
 
 
 def _motion_store(args):
+    return _motion_store_at(args.motions)
+
+
+def _motion_store_at(folder):
+    """The imported motions' folder: ``folder``, else ``$AVATAR_MOTIONS``, else ./avatar-motions."""
     import os
 
     from motions.store import MotionStore
 
-    return MotionStore(Path(args.motions or os.environ.get("AVATAR_MOTIONS") or "avatar-motions"))
+    return MotionStore(Path(folder or os.environ.get("AVATAR_MOTIONS") or "avatar-motions"))
 
 
 def cmd_motions_list(args) -> int:
@@ -626,12 +631,31 @@ def cmd_play(args) -> int:
 def cmd_crowd(args) -> int:
     from runtime.app import crowd
 
+    motions = _crowd_motions(args.motion or (), args.motions_dir)
     out = crowd(library=args.library, count=args.count, seed=args.seed, window=args.window,
                 record=args.record, frames=args.frames, size=args.size, captures=args.captures,
-                gltf=tuple(args.gltf or ()))
+                gltf=tuple(args.gltf or ()), motions=motions)
     _report_run(f"crowd of {out.get('count')} characters ({out.get('kinds')} avatars from "
                 f"{out.get('source')})", out)
     return 0
+
+
+def _crowd_motions(pairs, store_dir) -> dict:
+    """{slot: Clip} from ``--motion SLOT=CLIP`` (a stored clip's name or a motion file)."""
+    from avatars.animation import load_motion
+
+    store = _motion_store_at(store_dir)
+    out = {}
+    for pair in pairs:
+        slot, eq, source = pair.partition("=")
+        if not eq or not slot or not source:
+            raise ValueError(f"--motion {pair!r}: expected SLOT=CLIP, e.g. walk=walk02")
+        clips = load_motion(source, store=store)
+        if len(clips) != 1:
+            raise ValueError(f"--motion {pair!r}: {source} holds {len(clips)} clips; import the one "
+                             f"to use with 'avatar motions import' and name it")
+        out[slot] = clips[0]
+    return out
 
 
 def cmd_bench_runtime(args) -> int:
@@ -866,6 +890,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--captures", choices=("latest", "all"), default="latest",
                    help="each subject's latest capture, or all dates mixed")
     s.add_argument("--gltf", action="append", help="a rigged glTF character to add (repeatable)")
+    s.add_argument("--motion", action="append", metavar="SLOT=CLIP",
+                   help="replace a clip of the default set (idle, walk, run, jump, turn) with a stored "
+                        "clip or a motion file, e.g. walk=walk02 (repeatable); walk, run and turn must "
+                        "be one cycle (import with --trim A:B --loop)")
+    s.add_argument("--motions", dest="motions_dir", help="folder of imported motions (default "
+                   "$AVATAR_MOTIONS or ./avatar-motions)")
     s.set_defaults(func=cmd_crowd)
 
     bench = sub.add_parser("bench", help="benchmarks")

@@ -57,8 +57,8 @@ from .clip import Clip
 from .humanoid import canonical_skeleton
 from .skeleton import Skeleton
 
-__all__ = ["CLIP_NAMES", "MotionSourceMissing", "cache_root", "default_clips", "idle_clip",
-           "motion_source_dir", "user_cache_root"]
+__all__ = ["CLIP_NAMES", "LOOP_SEAM_LIMIT_DEG", "MotionSourceMissing", "cache_root", "convert_clip",
+           "default_clips", "idle_clip", "motion_source_dir", "user_cache_root"]
 
 #: The clips :func:`default_clips` returns, in order.
 CLIP_NAMES: tuple[str, ...] = ("idle", "walk", "run", "jump", "turn")
@@ -251,38 +251,73 @@ def _rebase(clip: Clip, like: Clip) -> Clip:
 
 
 def _convert(name: str, source: Path, target: Skeleton) -> Clip:
-    """Read, loop, retarget. The DeepMimic walk and run cycles do not close (their last
-    frame differs from the first by up to 29 degrees at a shoulder, 18 at a knee, 11 at
-    the pelvis), so looping clips are made seamless with :func:`motions.ops.make_loop`
-    on the source, the residual spread where it moves no planted foot, and the jump in
-    the middle of the cycle is taken out the same way (:func:`motions.ops.remove_jumps`,
-    split evenly between the frames before and after it). The loop is then
-    retargeted as ``_CYCLES`` cycles in a row and the middle one kept: the foot-plant IK
-    sees the plant across the seam as one plant, so it closes too; a last
-    :func:`~motions.ops.make_loop` removes what is left (a fraction of a degree)."""
+    """Read a default clip's DeepMimic source and convert it (:func:`convert_clip`)."""
     from . import deepmimic
-    from .mapping import humanoid_map
-    from .ops import make_loop, remove_jumps, repeat_loop
 
-    try:
-        from .retarget import retarget
-    except ImportError as exc:  # pragma: no cover - retarget ships with motions
-        raise ImportError(f"default_clips needs motions.retarget to put {source.name} on the "
-                          f"canonical skeleton: {exc}") from exc
     file, degrees = _SOURCES[name]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", deepmimic.DeepMimicWarning)
         clip = deepmimic.read(source / file)
+    out = convert_clip(clip, target, loop=name in _LOOPS, turn_degrees=degrees, max_seam_deg=None)
+    return out.replace(name=_TITLES[name])
+
+
+#: A clip whose seam (its last frame against its first, the largest joint rotation) is
+#: beyond this many degrees is taken for a cut that is not one cycle: :func:`convert_clip`
+#: refuses to loop it rather than bend it shut. (Arbitrary cuts of CMU's walk: 39-88
+#: degrees; a cycle looped on import: 0. DeepMimic's own cycles open by up to 29 degrees
+#: and are closed regardless for the default set.)
+LOOP_SEAM_LIMIT_DEG = 20.0
+
+
+def convert_clip(clip: Clip, target: Skeleton | None = None, loop: bool = False,
+                 turn_degrees: float = 0.0, max_seam_deg: float | None = LOOP_SEAM_LIMIT_DEG) -> Clip:
+    """``clip`` (any humanoid skeleton :func:`motions.mapping.humanoid_map` maps) on
+    ``target`` (default the canonical skeleton), as the default set is made: read,
+    loop, retarget.
+
+    loop: the clip is one cycle of a looping motion (a walk, a run). Such a cycle rarely
+        closes as captured (DeepMimic's walk and run: up to 29 degrees at a shoulder, 18
+        at a knee, 11 at the pelvis between their last and first frames), so it is made
+        seamless with :func:`motions.ops.make_loop` on the source, the residual spread
+        where it moves no planted foot, and a jump in the middle of the cycle is taken
+        out the same way (:func:`motions.ops.remove_jumps`, split evenly between the
+        frames before and after it). The loop is then retargeted as ``_CYCLES`` cycles
+        in a row and the middle one kept: the foot-plant IK sees the plant across the
+        seam as one plant, so it closes too; a last :func:`~motions.ops.make_loop`
+        removes what is left (a fraction of a degree).
+    turn_degrees: bend the clip onto an arc turning this much to the left (``turn``).
+    max_seam_deg: with ``loop``, ClipError when the clip's seam is beyond this (it is not
+        one cycle: trim and loop it on import); None closes any seam.
+    """
+    from .mapping import humanoid_map
+    from .ops import loop_seam_report, make_loop, remove_jumps, repeat_loop
+
+    try:
+        from .retarget import retarget
+    except ImportError as exc:  # pragma: no cover - retarget ships with motions
+        raise ImportError(f"convert_clip needs motions.retarget to put {clip.name!r} on the "
+                          f"canonical skeleton: {exc}") from exc
+    target = target if target is not None else canonical_skeleton()
     src_map, tgt_map = humanoid_map(clip.skeleton), humanoid_map(target)
     cycles = 1
-    if name in _LOOPS:
+    if loop:
+        from .clip import ClipError
+
+        if clip.frame_count < 4:
+            raise ClipError(f"clip {clip.name!r}: a loop needs at least 4 frames, it has {clip.frame_count}")
+        seam = float(loop_seam_report(clip).pop.max())
+        if max_seam_deg is not None and seam > max_seam_deg:
+            raise ClipError(f"clip {clip.name!r} is not one cycle: its last frame is {seam:.0f} degrees "
+                            f"from its first (more than {max_seam_deg:g}); trim it to a cycle and "
+                            f"loop it on import (avatar motions import ... --trim A:B --loop)")
         plants, feet = _plants(clip, src_map)
         clip = make_loop(clip, max_trim=_MAX_TRIM, contacts=plants, feet=feet)
         plants, _ = _plants(clip, src_map)
         clip = remove_jumps(clip, contacts=plants, feet=feet)
         cycles = _CYCLES
-    clip = _bend(clip, degrees)
-    turning = degrees != 0
+    clip = _bend(clip, turn_degrees)
+    turning = turn_degrees != 0
     n = clip.frame_count - 1
     if cycles > 1:
         clip = repeat_loop(clip, cycles, keep_turn=turning)
@@ -292,7 +327,7 @@ def _convert(name: str, source: Path, target: Skeleton) -> Clip:
         out = _rebase(out.slice(mid * n, (mid + 1) * n + 1), out)
         feet = (tgt_map["leftFoot"], tgt_map["rightFoot"])
         out = make_loop(out, keep_turn=turning, contacts=True, feet=feet)
-    return Clip(target, out.fps, out.rotations, out.root_translation, name=_TITLES[name],
+    return Clip(target, out.fps, out.rotations, out.root_translation, name=clip.name,
                 contacts=out.contacts)
 
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from .camera import Camera, OrbitControls
 from .gl import GLContext, NoDisplayError, RenderError
-from .population import Population, load_gltf_kind, make_kind, mannequin_avatar
+from .population import Population, load_gltf_kind, make_kind, mannequin_avatar, motion_set
 from .renderer import FrameTimer, Renderer
 from .scene import CrowdScene, SceneSettings
 from .skinning import instance_matrices
@@ -223,23 +223,24 @@ def play(avatar_path, clip=None, record=None, frames: int | None = None, window:
 # -- crowd ------------------------------------------------------------------------------------
 
 
-def _population(library, count, seed, captures, gltf=(), guests: float = 0.0):
+def _population(library, count, seed, captures, gltf=(), guests: float = 0.0, clips=None):
     """The library's population (or mannequins when there is no library), plus glTF
-    guests: ``gltf`` paths each joining with ``guests`` of the count (default 10 %)."""
+    guests: ``gltf`` paths each joining with ``guests`` of the count (default 10 %).
+    clips: the motion set (None: the default set)."""
     from avatars.library import Library, LibraryError
 
     try:
         lib = Library.open(library)
-        pop = Population.from_library(lib, count, seed=seed, captures=captures, progress=True)
+        pop = Population.from_library(lib, count, seed=seed, captures=captures, clips=clips, progress=True)
         source = f"library {lib.root}"
     except LibraryError:
         if library is not None:
             raise
         pop = Population.from_avatars([mannequin_avatar(h) for h in (1.62, 1.75, 1.86)], count, seed=seed,
-                                      names=["mannequin-162", "mannequin-175", "mannequin-186"])
+                                      clips=clips, names=["mannequin-162", "mannequin-175", "mannequin-186"])
         source = "built-in mannequins (no avatar library found; pass --library)"
     for g in gltf:
-        k = load_gltf_kind(g)
+        k = load_gltf_kind(g, clips)
         pop = pop.add(k, max(1, int(round((guests or 0.1) * count))))
         source += f" + {Path(g).name}"
     return pop, source
@@ -247,11 +248,12 @@ def _population(library, count, seed, captures, gltf=(), guests: float = 0.0):
 
 def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, record=None,
           frames: int | None = None, size=(640, 480), captures: str = "latest", gltf=(),
-          fps: float = 30.0, settings: SceneSettings | None = None, ground=None) -> dict:
+          fps: float = 30.0, settings: SceneSettings | None = None, ground=None, motions=None) -> dict:
     """A crowd walking, running and jumping and looking at a moving target (see
     :class:`runtime.scene.CrowdScene`). library: a library folder (None: the default
     library; without one, built-in mannequins). gltf: rigged glTF files whose
-    characters join the crowd. Returns a summary dict."""
+    characters join the crowd. motions: {slot: Clip} replacing clips of the default
+    set (:func:`runtime.population.motion_set`). Returns a summary dict."""
     size = parse_size(size)
     if count < 1:
         raise AppError(f"count {count}: need at least one character")
@@ -259,7 +261,8 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
         frames = 90
     orbit = None
     with _context(size, window, "rapid-avatar crowd") as gl, Renderer(gl) as r:    # no display: fail first
-        pop, source = _population(library, count, seed, captures, gltf)
+        clips = motion_set(motions) if motions else None
+        pop, source = _population(library, count, seed, captures, gltf, clips=clips)
         scene = CrowdScene(pop, settings or SceneSettings(), seed=seed, ground=ground)
         print(f"crowd: {pop.count} characters of {len(pop.kinds)} avatars from {source}", file=sys.stderr)
         scene.attach(r)

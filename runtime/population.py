@@ -230,6 +230,31 @@ class RetargetCache:
 DEFAULT_CACHE = RetargetCache()
 
 
+def motion_set(replace: dict | None = None) -> dict:
+    """The crowd's clips on the canonical skeleton: the default set, with the slots of
+    ``replace`` ({slot: Clip}, slots of :data:`CLIP_KEYS`) replaced by those clips (motion
+    capture on any humanoid skeleton) converted as the default set is
+    (:func:`motions.defaults.convert_clip`: walk, run and turn looped seamlessly, the
+    feet kept planted). The locomotion checks the result (walk slower than run, both
+    forward); a clip that is not one cycle is refused by the conversion."""
+    from motions import Clip
+    from motions.defaults import convert_clip
+
+    out = dict(default_clips())
+    for slot, clip in (replace or {}).items():
+        if slot not in CLIP_KEYS:
+            raise PopulationError(f"clip slot {slot!r}: expected one of {', '.join(CLIP_KEYS)}")
+        if not isinstance(clip, Clip):
+            raise PopulationError(f"clip for {slot!r}: expected a motions.Clip, got {type(clip).__name__}")
+        out[slot] = convert_clip(clip, loop=slot in ("walk", "run", "turn")).replace(
+            name=f"{slot} ({clip.name})")
+    if replace:
+        from .animation import LocomotionClips
+
+        LocomotionClips(out, name="the crowd's motion set")     # walk slower than run, both forward
+    return out
+
+
 def _source_clips(clips) -> dict:
     if clips is None:
         clips = default_clips()

@@ -115,3 +115,24 @@ def test_cli_play_crowd_and_bench(tmp_path, capsys):
                  "160x128", "--json"]) == 0
     row = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert row["count"] == 20 and {"update_ms", "frame_ms", "renderer"} <= set(row)
+
+
+def test_cli_crowd_walks_with_a_stored_clip(tmp_path, shared_data, monkeypatch, capsys):
+    from avatar_cli.main import main
+
+    monkeypatch.setenv("AVATAR_LIBRARY", str(tmp_path / "no-library"))
+    monkeypatch.setenv("AVATAR_MOTIONS", str(tmp_path / "motions"))
+    walk = shared_data / "bvh" / "cmu" / "cmu_02_walk.bvh"
+    assert main(["motions", "import", str(walk), "--scale", "0.056444", "--name", "walk02",
+                 "--trim", "0.5:2.5", "--loop"]) == 0
+    assert main(["crowd", "--count", "6", "--frames", "3", "--record", str(tmp_path / "f"),
+                 "--size", "160x120", "--motion", "walk=walk02"]) == 0
+    assert len(frames_of(tmp_path / "f")) == 3
+    capsys.readouterr()
+    assert main(["crowd", "--count", "2", "--frames", "1", "--record", str(tmp_path / "g"),
+                 "--motion", "walk"]) == 2
+    assert "expected SLOT=CLIP" in capsys.readouterr().err
+    assert main(["motions", "import", str(walk), "--scale", "0.056444", "--name", "raw"]) == 0
+    assert main(["crowd", "--count", "2", "--frames", "1", "--record", str(tmp_path / "g"),
+                 "--motion", "walk=raw"]) == 2
+    assert "not one cycle" in capsys.readouterr().err

@@ -174,3 +174,59 @@ def test_non_humanoid_captures_are_left_out_with_a_note(tmp_path):
     only_pipe.add_capture("pipe", tube_avatar(), "2026-01-01T10:00:00+00:00")
     with pytest.raises(PopulationError, match="no sampled capture could be used"):
         Population.from_library(only_pipe, count=3, cache=RetargetCache(disk=False))
+
+
+# --------------------------------------------------------------------------- the crowd's motion set
+
+
+@pytest.fixture(scope="module")
+def cmu_walk(shared_data):
+    from motions import bvh
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return bvh.read(shared_data / "bvh" / "cmu" / "cmu_02_walk.bvh", scale=0.056444)
+
+
+def test_a_crowd_walks_with_imported_motion_capture(cmu_walk):
+    # CMU's walk, cut to a cycle and looped on import, replaces the default walk: it is
+    # retargeted onto the canonical skeleton as the default set is, and the locomotion
+    # reads its own speed from it.
+    from motions.defaults import default_clips
+    from motions.editing import ClipEdit, edit_clip
+    from motions.ops import loop_seam_report
+    from runtime.animation import LocomotionClips
+    from runtime.population import motion_set
+
+    cycle, report = edit_clip(cmu_walk, ClipEdit(trim=(0.5, 2.5), loop=True, name="cmu walk"))
+    clips = motion_set({"walk": cycle})
+    defaults = default_clips()
+    assert set(clips) == set(defaults) and clips["walk"].name == "walk (cmu walk)"
+    for name in ("idle", "run", "jump", "turn"):
+        assert clips[name].name == defaults[name].name
+        np.testing.assert_array_equal(clips[name].rotations, defaults[name].rotations)
+    walk = clips["walk"]
+    assert walk.skeleton.topology_difference(defaults["walk"].skeleton) is None
+    assert loop_seam_report(walk).pop.max() < 0.5
+    root = cycle.root_translation
+    speed = np.linalg.norm(root[-1, [0, 2]] - root[0, [0, 2]]) / cycle.duration    # CMU: 1.2 m/s
+    loco = LocomotionClips(clips)
+    assert loco.speeds[0] == pytest.approx(speed, rel=0.15), (loco.speeds[0], speed)
+    pop = Population.from_avatars([mannequin_avatar(1.7)], 6, clips=clips)
+    assert pop.kinds[0].clips.speeds[0] == pytest.approx(loco.speeds[0], rel=0.15)
+
+
+def test_the_motion_set_refuses_what_it_cannot_loop_or_place(cmu_walk):
+    from motions import ClipError
+    from runtime.animation import AnimationError
+    from runtime.population import motion_set
+
+    piece = cmu_walk.slice(60, 301)                                   # 2 s, not one cycle
+    with pytest.raises(ClipError, match="not one cycle.*--loop"):
+        motion_set({"walk": piece})
+    with pytest.raises(PopulationError, match="slot 'dance'"):
+        motion_set({"dance": piece})
+    from motions.defaults import default_clips
+
+    with pytest.raises(AnimationError, match="slower than run"):
+        motion_set({"walk": default_clips()["run"]})                 # walk as fast as the run
