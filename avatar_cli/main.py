@@ -622,8 +622,17 @@ def _report_run(what: str, out: dict) -> None:
 def cmd_play(args) -> int:
     from runtime.app import play
 
+    motion = None
+    if args.motion:
+        from avatars.animation import load_motion
+
+        clips = load_motion(args.motion, store=_motion_store_at(args.motions_dir))
+        if len(clips) != 1:
+            raise ValueError(f"--motion {args.motion}: it holds {len(clips)} clips; import the one to "
+                             f"play with 'avatar motions import' and name it")
+        motion = clips[0]
     out = play(args.avatar, clip=args.clip, record=args.record, frames=args.frames,
-               window=args.window, size=args.size)
+               window=args.window, size=args.size, motion=motion)
     _report_run(f"played {args.avatar} ({out.get('clip')})", out)
     return 0
 
@@ -881,6 +890,10 @@ def build_parser() -> argparse.ArgumentParser:
     s = with_view(sub.add_parser("play", help="play one character, in a window or headless"))
     s.add_argument("avatar", help="a rigged .glb/.gltf")
     s.add_argument("--clip", help="a clip of the file, or a default clip (idle, walk, run, jump, turn)")
+    s.add_argument("--motion", help="a stored clip's name or a motion file (.bvh, .glb, DeepMimic), "
+                                    "retargeted onto the character")
+    s.add_argument("--motions", dest="motions_dir", help="folder of imported motions (default "
+                   "$AVATAR_MOTIONS or ./avatar-motions)")
     s.set_defaults(func=cmd_play)
 
     s = with_view(sub.add_parser("crowd", help="a crowd of everyone captured, walking, running, jumping"))

@@ -153,11 +153,12 @@ def _loop(gl: GLContext, frames, record, fps, step) -> dict:
 
 
 def play(avatar_path, clip=None, record=None, frames: int | None = None, window: bool = False,
-         size=(640, 480), fps: float = 30.0) -> dict:
+         size=(640, 480), fps: float = 30.0, motion=None) -> dict:
     """Play one character: a clip of its own file (by name; default its first), or one
-    of the default motion set (idle, walk, run, jump, turn) retargeted onto it. The
-    clip loops with its root motion carried over, the camera following. Returns a
-    summary dict (frames, seconds, frame_ms, clip, record)."""
+    of the default motion set (idle, walk, run, jump, turn) retargeted onto it, or
+    ``motion`` (a motions.Clip on any humanoid skeleton: an imported take) retargeted
+    onto it. The clip loops with its root motion carried over, the camera following.
+    Returns a summary dict (frames, seconds, frame_ms, clip, record)."""
     from avatars import gltf
     from motions.defaults import CLIP_NAMES
 
@@ -170,7 +171,16 @@ def play(avatar_path, clip=None, record=None, frames: int | None = None, window:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         avatar, own = gltf.read(path)
-    if clip is None and own:
+    if motion is not None:
+        if clip is not None:
+            raise AppError("play: give a clip name or a motion, not both")
+        from avatars.animation import retarget_onto
+
+        from .population import face_forward
+
+        avatar = face_forward(avatar)
+        chosen = retarget_onto([motion], avatar).clips[0]
+    elif clip is None and own:
         chosen = own[0]
     elif clip is not None and any(c.name == clip for c in own):
         chosen = next(c for c in own if c.name == clip)

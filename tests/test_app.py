@@ -136,3 +136,21 @@ def test_cli_crowd_walks_with_a_stored_clip(tmp_path, shared_data, monkeypatch, 
     assert main(["crowd", "--count", "2", "--frames", "1", "--record", str(tmp_path / "g"),
                  "--motion", "walk=raw"]) == 2
     assert "not one cycle" in capsys.readouterr().err
+
+
+def test_play_an_imported_take_on_a_character(tmp_path, shared_data, monkeypatch, capsys):
+    from avatar_cli.main import main
+    from motions import bvh
+
+    monkeypatch.setenv("AVATAR_MOTIONS", str(tmp_path / "motions"))
+    walk = shared_data / "bvh" / "cmu" / "cmu_02_walk.bvh"
+    cesium = shared_data / "gltf" / "CesiumMan.glb"
+    assert main(["motions", "import", str(walk), "--scale", "0.056444", "--name", "walk02",
+                 "--trim", "0.5:2.5", "--loop"]) == 0
+    assert main(["play", str(cesium), "--motion", "walk02", "--frames", "4", "--record",
+                 str(tmp_path / "p"), "--size", "160x120"]) == 0
+    assert len(frames_of(tmp_path / "p")) == 4
+    out = play(cesium, motion=bvh.read(walk, scale=0.056444), frames=2, record=tmp_path / "q", size=(160, 120))
+    assert out["recorded"] == 2 and out["clip"] == "cmu_02_walk"          # not the file's own clip
+    with pytest.raises(AppError, match="not both"):
+        play(cesium, clip="walk", motion=bvh.read(walk, scale=0.056444), frames=1, record=tmp_path / "r")
