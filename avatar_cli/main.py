@@ -435,6 +435,19 @@ def _import_names(name: str, store, count: int, force: bool) -> list[str]:
     return names
 
 
+def cmd_motions_export(args) -> int:
+    from avatars.animation import load_motion
+    from avatars.vrma import write_vrma
+
+    clips = load_motion(args.source, scale=args.scale, up=args.up, fps=args.fps, store=_motion_store(args))
+    if len(clips) != 1:
+        raise ValueError(f"{args.source} holds {len(clips)} clips; import the one to export with "
+                         f"'avatar motions import' and name it")
+    out = write_vrma(args.out, clips[0])
+    print(f"wrote {out}: {clips[0].name!r} as VRM Animation ({clips[0].duration:.2f} s), for any VRM avatar")
+    return 0
+
+
 def cmd_motions_retarget(args) -> int:
     from avatars.animation import retarget_file
 
@@ -953,6 +966,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "to find frames that match (default 0.3; 0: loop the frames as given)")
     s.add_argument("--in-place", action="store_true", help="remove the root's ground travel")
     s.set_defaults(func=cmd_motions_import)
+    s = with_bvh(with_store(msub.add_parser(
+        "export", help="write a motion as VRM Animation (.vrma), which VRM applications play on any VRM")))
+    s.add_argument("source", help="a stored or default clip's name, or a .bvh/.glb/.gltf/.txt file")
+    s.add_argument("out", help="OUT.vrma")
+    s.set_defaults(func=cmd_motions_export)
     s = with_bvh(with_store(msub.add_parser(
         "retarget", help="put a motion onto a rigged character and write a GLB")))
     s.add_argument("source", help="a .bvh/.glb/.gltf/.txt file or a clip name")

@@ -88,3 +88,29 @@ def test_import_edits_a_take_and_a_stored_clip(shared_data, tmp_path, capsys, mo
     assert main(["motions", "import", "walk02", "--name", "x", "--trim", "2"]) == 2
     assert "START:END" in capsys.readouterr().err
     assert sorted(p.name for p in (tmp_path / "motions").iterdir()) == before
+
+
+def test_export_a_clip_as_vrm_animation(shared_data, tmp_path, capsys, monkeypatch, gltf_validator):
+    import pygltflib
+
+    from motions import canonical_skeleton
+
+    monkeypatch.setenv("AVATAR_MOTIONS", str(tmp_path / "motions"))
+    walk = shared_data / "bvh" / "cmu" / "cmu_02_walk.bvh"
+    assert main(["motions", "import", str(walk), "--scale", str(CMU), "--name", "walk02",
+                 "--trim", "0.5:2.5", "--loop"]) == 0
+    for source in ("walk02", "run"):
+        out = tmp_path / f"{source}.vrma"
+        assert main(["motions", "export", source, str(out)]) == 0
+        assert "as VRM Animation" in capsys.readouterr().out
+        gltf_validator(out)
+        doc = pygltflib.GLTF2.load_binary(str(out))
+        bones = doc.extensions["VRMC_vrm_animation"]["humanoid"]["humanBones"]
+        assert doc.extensions["VRMC_vrm_animation"]["specVersion"] == "1.0"
+        assert set(bones) == set(canonical_skeleton().names) and not doc.meshes
+        assert all(n.rotation is None for n in doc.nodes)        # rest rotations: none (T-pose)
+        (anim,) = doc.animations
+        paths = sorted((c.target.path, doc.nodes[c.target.node].name) for c in anim.channels)
+        assert ("translation", "hips") in paths and sum(p == "translation" for p, _ in paths) == 1
+    assert main(["motions", "export", "walk02", str(tmp_path / "w.glb")]) == 2
+    assert "named .vrma" in capsys.readouterr().err

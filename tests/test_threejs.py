@@ -203,6 +203,50 @@ def test_three_vrm_reads_our_vrm_and_poses_its_humanoid_as_we_do(person, tmp_pat
     assert iou(rest, theirs[..., 3] > 0) < 0.9
 
 
+@pytest.mark.parametrize("source", ["default walk", "CMU walk"])
+def test_three_vrm_animation_plays_our_vrma_as_the_spec_says(person, tmp_path, shared_data, source):
+    """A .vrma we write, played on our VRM by pixiv's three-vrm-animation (what VRM web
+    apps play motions with), puts every human bone where the VRM Animation spec says:
+    the file's rotations applied to the T-posed normalised humanoid, the hips'
+    translation scaled by the two hips heights."""
+    from avatars.vrma import on_canonical, write_vrma
+    from motions import Skeleton, bvh, forward_kinematics
+    from motions.defaults import default_clips
+    from motions.editing import ClipEdit, edit_clip
+
+    avatar, _ = person
+    path, _ = write_vrm(tmp_path / "ana.vrm", avatar)
+    back, _ = gltf.read(path)
+    if source == "default walk":
+        clip = default_clips()["walk"]
+    else:
+        take = bvh.read(shared_data / "bvh" / "cmu" / "cmu_02_walk.bvh", scale=0.056444)
+        clip, _ = edit_clip(take, ClipEdit(trim=(0.5, 2.5), loop=True))
+    motion = write_vrma(tmp_path / "walk.vrma", clip)
+    canon = on_canonical(clip)                               # what the file holds
+    t = 12 / canon.fps                                       # on a key
+    _, read = threejs.render_vrm(path, CAMERA, vrma=motion, vrma_time=t)
+    theirs = read["positions"]
+    # The spec's pose: the VRM's T-pose with every rest rotation taken out (the
+    # normalised humanoid), the file's local rotations on it, the hips where the file
+    # puts them times the ratio of the hips heights.
+    sk = back.skeleton
+    rest = sk.rest_positions
+    offsets = np.array([rest[j] - (rest[p] if p >= 0 else 0.0) for j, p in enumerate(sk.parents)])
+    normalised = Skeleton(sk.names, sk.parents, offsets, np.tile([0.0, 0.0, 0.0, 1.0], (sk.joint_count, 1)))
+    rot, root = canon.sample([t])
+    order = [canon.skeleton.index[n] for n in sk.names]
+    hips = canon.skeleton.index["hips"]
+    scale = rest[sk.index["hips"], 1] / canon.skeleton.rest_positions[hips, 1]
+    expected = forward_kinematics(normalised, rot[0][order], root[0] * scale)[..., :3, 3]
+    got = np.array([theirs[n] for n in sk.names])
+    err = np.linalg.norm(got - expected, axis=1)
+    # Measured: under 0.0001 mm for every bone (float32 in the file and in three.js).
+    assert err.max() < 1e-3, dict(zip(sk.names, np.round(err * 1000, 2)))
+    # The motion moved the bones: the T-pose is far from it.
+    assert np.linalg.norm(got - rest, axis=1).max() > 0.1
+
+
 def _mapped_strips(tmp_path):
     """Four strips with materials of their own, each with a tilted-block normal map
     (scales 1, 0.5, 1.5, -1), two glowing (a map times 0.6, a plain colour), mapped

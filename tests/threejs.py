@@ -1,7 +1,9 @@
 """Drawing glTF files with another viewer: three.js (GLTFLoader, WebGL through
-SwiftShader) in headless Chromium, and VRM files with pixiv's three-vrm.
+SwiftShader) in headless Chromium, VRM files with pixiv's three-vrm, and VRM Animation
+files with its three-vrm-animation.
 
-``make test`` installs Chromium (Debian's ``chromium``), three.js and three-vrm (npm,
+``make test`` installs Chromium (Debian's ``chromium``), three.js, three-vrm and
+three-vrm-animation (npm,
 in ``tools/threejs-viewer``). :func:`ours` draws the same with the runtime renderer,
 unlit, and :func:`compare` sets the two pictures side by side. The page ``tools/threejs-viewer/render.html`` loads a file,
 poses it, draws one frame and POSTs the PNG back to the small HTTP server here, which
@@ -51,7 +53,8 @@ def missing() -> str | None:
     """Why three.js pictures cannot be made here, or None."""
     if chromium() is None:
         return "Chromium is not installed (make test installs Debian's chromium)"
-    for module in ("three/build/three.module.js", "@pixiv/three-vrm/lib/three-vrm.module.js"):
+    for module in ("three/build/three.module.js", "@pixiv/three-vrm/lib/three-vrm.module.js",
+                   "@pixiv/three-vrm-animation/lib/three-vrm-animation.module.js"):
         if not (ROOT / "node_modules" / module).exists():
             return f"{module.split('/build')[0].split('/lib')[0]} is not installed (make test runs npm ci in {ROOT})"
     return None
@@ -149,25 +152,32 @@ def render(path, camera, clip: str | int | None = None, time: float = 0.0, aniso
 
 
 def render_vrm(path, camera, pose: dict | None = None, anisotropy: float | None = None,
-               timeout: float = 90.0) -> tuple[np.ndarray, dict]:
+               timeout: float = 90.0, vrma=None, vrma_time: float = 0.0) -> tuple[np.ndarray, dict]:
     """The VRM file at ``path`` loaded by pixiv's three-vrm (``VRMLoaderPlugin``, what VRM
     web apps use), its normalised humanoid posed by ``pose`` ({VRM bone: (x, y, z, w)},
-    rotations relative to the T-pose in world axes), drawn as :func:`render` draws.
+    rotations relative to the T-pose in world axes) or by the VRM Animation file ``vrma``
+    at ``vrma_time`` seconds (three-vrm-animation), drawn as :func:`render` draws.
     Returns the picture and what three-vrm read: ``metaVersion``, ``name``, ``authors``,
-    ``licenseUrl`` and ``bones`` (the human bones it found)."""
+    ``licenseUrl``, ``bones`` (the human bones it found) and, with ``vrma``,
+    ``positions`` ({bone: world position})."""
     query = {"vrm": 1, "vrmPose": json.dumps({k: [float(x) for x in q] for k, q in (pose or {}).items()})}
     if anisotropy is not None:
         query["anisotropy"] = anisotropy
-    image, vrm = _draw(path, camera, query, timeout)
+    files = {}
+    if vrma is not None:
+        files["motion.vrma"] = str(vrma)
+        query.update({"vrma": "/files/motion.vrma", "vrmaTime": repr(float(vrma_time))})
+    image, vrm = _draw(path, camera, query, timeout, files)
     return image, vrm
 
 
-def _draw(path, camera, query: dict, timeout: float) -> tuple[np.ndarray, dict | None]:
+def _draw(path, camera, query: dict, timeout: float, files: dict | None = None) -> tuple[np.ndarray, dict | None]:
     why = missing()
     if why:
         raise ViewerError(why)
     result = {"event": threading.Event()}
-    handler = type("Handler", (_Handler,), {"files": {"model.glb": str(path)}, "result": result})
+    handler = type("Handler", (_Handler,), {"files": {"model.glb": str(path), **(files or {})},
+                                            "result": result})
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(handler, directory=str(ROOT)))
     threading.Thread(target=server.serve_forever, daemon=True).start()
     w, h = camera.size

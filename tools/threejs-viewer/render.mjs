@@ -16,12 +16,16 @@
 //   vrm: 1 loads the file with pixiv's three-vrm (VRMLoaderPlugin; VRM 1.0 or 0.x), as
 //   VRM web apps do, reports its meta and humanoid bones, and poses its normalised humanoid by
 //   vrmPose: JSON {VRM bone name: [x, y, z, w]} (rotations of the normalised bones,
-//   whose rest is the T-pose with axes along the world's).
+//   whose rest is the T-pose with axes along the world's), or by
+//   vrma: URL of a VRM Animation (.vrma) played on it with pixiv's three-vrm-animation
+//   (VRMAnimationLoaderPlugin, createVRMAnimationClip) at vrmaTime seconds; the answer
+//   then holds every human bone's world position ("positions").
 // The background is transparent: alpha 0 where nothing was drawn.
 import * as THREE from "three";
 import { GLTFLoader } from "three/addons/loaders/GLTFLoader.js";
 import { MeshoptDecoder } from "three/addons/libs/meshopt_decoder.module.js";
 import { VRMLoaderPlugin, VRMMetaLoaderPlugin } from "@pixiv/three-vrm";
+import { VRMAnimationLoaderPlugin, createVRMAnimationClip } from "@pixiv/three-vrm-animation";
 
 const post = (body) => fetch("/result", { method: "POST", body });
 window.addEventListener("error", (e) => post("ERROR " + e.message));
@@ -57,7 +61,26 @@ if (asVrm) {
     if (!node) throw new Error(`three-vrm: the humanoid has no ${bone}`);
     node.quaternion.fromArray(quat);
   }
+  let positions = null;
+  if (q.has("vrma")) {
+    const motionLoader = new GLTFLoader();
+    motionLoader.register((parser) => new VRMAnimationLoaderPlugin(parser));
+    const motion = await motionLoader.loadAsync(q.get("vrma"));
+    const animations = motion.userData.vrmAnimations;
+    if (!animations?.length) throw new Error("three-vrm-animation found no VRM Animation in the file");
+    const mixer = new THREE.AnimationMixer(vrm.scene);
+    mixer.clipAction(createVRMAnimationClip(animations[0], vrm)).play();
+    mixer.setTime(Number(q.get("vrmaTime") ?? 0));
+  }
   vrm.update(0);
+  if (q.has("vrma")) {
+    vrm.scene.updateMatrixWorld(true);
+    positions = {};
+    for (const bone of Object.keys(vrm.humanoid.humanBones)) {
+      const node = vrm.humanoid.getRawBoneNode(bone);
+      if (node) positions[bone] = node.getWorldPosition(new THREE.Vector3()).toArray();
+    }
+  }
   // The meta as three-vrm read it (VRM 1.0: name, authors...; 0.x: title, author...),
   // without its thumbnail image, and the human bones it found.
   const meta = Object.entries(vrm.meta).filter(([, v]) => v === null || typeof v !== "object" || Array.isArray(v));
@@ -66,6 +89,7 @@ if (asVrm) {
     ...Object.fromEntries(meta),
     thumbnail: thumb ? [thumb.width, thumb.height] : null,
     bones: Object.keys(vrm.humanoid.humanBones).filter((b) => vrm.humanoid.getRawBoneNode(b)),
+    positions,
   };
 }
 gltf.scene.traverse((node) => {
