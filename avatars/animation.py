@@ -20,7 +20,7 @@ from . import gltf
 from .avatar import Avatar
 
 MOTION_SUFFIXES = {".bvh": "BVH", ".glb": "glTF", ".gltf": "glTF", ".txt": "DeepMimic",
-                   ".json": "DeepMimic"}
+                   ".json": "DeepMimic", ".vrma": "VRM Animation"}
 
 
 class MotionSourceError(ValueError):
@@ -29,8 +29,8 @@ class MotionSourceError(ValueError):
 
 def load_motion(source, *, scale: float = 1.0, up: str = "y", fps: float | None = None,
                 store: MotionStore | None = None) -> list[Clip]:
-    """Clips from ``source``: a ``.bvh``, ``.glb``/``.gltf`` (its animations), or DeepMimic
-    ``.txt``/``.json`` file, or the name of a stored or default clip.
+    """Clips from ``source``: a ``.bvh``, ``.glb``/``.gltf`` (its animations), VRM Animation
+    ``.vrma`` or DeepMimic ``.txt``/``.json`` file, or the name of a stored or default clip.
 
     scale, up, fps: for BVH only (units to metres, the file's up axis, a frame-rate
     override for files whose header is wrong).
@@ -42,6 +42,10 @@ def load_motion(source, *, scale: float = 1.0, up: str = "y", fps: float | None 
             raise FileNotFoundError(f"motion file {str(path)!r} does not exist")
         if suffix == ".bvh":
             return [bvh.read(path, scale=scale, up=up, fps=fps)]
+        if suffix == ".vrma":
+            from .vrma import read_vrma
+
+            return [read_vrma(path)]
         if suffix in (".glb", ".gltf"):
             _avatar, clips = gltf.read(path)
             if not clips:

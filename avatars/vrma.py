@@ -13,6 +13,11 @@ hips' translation by the ratio of the two hips heights.
 
 A clip on another skeleton is first put on the canonical one by
 :func:`motions.defaults.convert_clip` (the retargeting the default set goes through).
+
+:func:`read_vrma` reads any ``.vrma`` (ours, or one from another application: rest
+rotations, nodes between the bones, a root transform above the hips) into a clip whose
+joints are the file's human bones, named by their VRM names, so the retargeting maps it
+at once. Expression and look-at tracks are left out, with a warning.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ import pygltflib as gl
 
 from motions import Clip, canonical_skeleton
 
+from . import gltf
 from .gltf import GENERATOR, _add_animation, _Buffer, _glb, _version
 
 #: The glTF extension of VRM Animation and the version written.
@@ -87,4 +93,54 @@ def write_vrma(path, clip: Clip) -> Path:
     return write_bytes(path, to_vrma_bytes(clip))
 
 
-__all__ = ["EXTENSION", "SPEC_VERSION", "VrmaError", "on_canonical", "to_vrma_bytes", "write_vrma"]
+def read_vrma(path) -> Clip:
+    """The humanoid animation of a ``.vrma`` file as a clip on a skeleton of its human
+    bones (VRM names; their rest pose from the nodes, everything above and between them
+    folded in). GltfError (a ValueError) naming the file and the problem."""
+    import warnings
+
+    path = Path(path)
+    d = gltf._parse(path.read_bytes(), path.name, path.parent)
+    ext = (d.doc.extensions or {}).get(EXTENSION)
+    if not isinstance(ext, dict):
+        raise d.fail(f"not a VRM Animation: no {EXTENSION} extension")
+    bones = ((ext.get("humanoid") or {}).get("humanBones") or {})
+    try:
+        by_node = {int(v["node"]): str(k) for k, v in bones.items()}
+    except (TypeError, KeyError, ValueError):
+        raise d.fail(f"{EXTENSION}.humanoid.humanBones: every bone needs a node index") from None
+    n_nodes = len(d.doc.nodes)
+    if "hips" not in bones or any(not 0 <= n < n_nodes for n in by_node):
+        raise d.fail(f"{EXTENSION}.humanoid.humanBones: needs hips, and nodes that exist")
+    if len(by_node) != len(bones):
+        raise d.fail(f"{EXTENSION}.humanoid.humanBones: two bones share a node")
+    if ext.get("expressions") or ext.get("lookAt"):
+        warnings.warn(f"{path.name}: its expression and look-at tracks are left out (a clip holds "
+                      f"the humanoid's motion)", gltf.GltfWarning, stacklevel=2)
+    if not d.doc.animations:
+        raise d.fail("the file has no animation")
+    node_parent = gltf._node_parents(d)
+    listed = sorted(by_node)
+    joint_nodes = [listed[k] for k in gltf._topological_order(listed, node_parent)]
+    in_joints = {n: k for k, n in enumerate(joint_nodes)}
+    parents = []
+    for n in joint_nodes:
+        p = node_parent[n]
+        while p >= 0 and p not in in_joints:
+            p = node_parent[p]
+        parents.append(in_joints[p] if p >= 0 else -1)
+    if parents.count(-1) != 1 or by_node[joint_nodes[0]] != "hips":
+        raise d.fail("the human bones must form one tree under hips")
+    local = np.stack([gltf._local_matrix(node) for node in d.doc.nodes])
+    world = gltf._world_matrices(d, node_parent, local)[joint_nodes]
+    names = [by_node[n] for n in joint_nodes]
+    skeleton = gltf._skeleton_from_world(d, names, parents, world)
+    clip = gltf._read_animation(d, 0, d.doc.animations[0], joint_nodes, node_parent, local, skeleton,
+                                plain=False)
+    if clip is None:
+        raise d.fail("its animation moves none of the human bones")
+    return clip.replace(name=d.doc.animations[0].name or path.stem)
+
+
+__all__ = ["EXTENSION", "SPEC_VERSION", "VrmaError", "on_canonical", "read_vrma", "to_vrma_bytes",
+           "write_vrma"]

@@ -114,3 +114,9 @@ def test_export_a_clip_as_vrm_animation(shared_data, tmp_path, capsys, monkeypat
         assert ("translation", "hips") in paths and sum(p == "translation" for p, _ in paths) == 1
     assert main(["motions", "export", "walk02", str(tmp_path / "w.glb")]) == 2
     assert "named .vrma" in capsys.readouterr().err
+    # A .vrma is a motion source like any other: stored, and retargeted onto a character.
+    assert main(["motions", "import", str(tmp_path / "run.vrma"), "--name", "run-vrma"]) == 0
+    out = tmp_path / "cesium-run.glb"
+    assert main(["motions", "retarget", "run-vrma", "--onto", str(shared_data / "gltf" / "CesiumMan.glb"),
+                 "-o", str(out)]) == 0
+    gltf_validator(out)
