@@ -390,6 +390,36 @@ def _hash_file(path: Path, sync: bool = False) -> dict:
     return {"bytes": size, "sha256": digest.hexdigest()}
 
 
+def _outside_problem(capture_path: Path, rel: str) -> str | None:
+    """The problem when capture.json records a path that leaves the capture, else None."""
+    if Path(rel).is_absolute() or ".." in Path(rel).parts:
+        return f"{capture_path / CAPTURE_FILE} records a file outside the capture: {rel!r}"
+    return None
+
+
+def _recorded_file_problem(capture_path: Path, rel: str, expected, found: dict | None = None) -> str | None:
+    """What is wrong with file ``rel`` of a capture against its capture.json record
+    ``expected`` ({"bytes", "sha256"}), reading it unless ``found`` (its own record, e.g.
+    of a copy) is given; None when it matches. Paths that leave the capture are refused
+    without being read."""
+    outside = _outside_problem(capture_path, rel)
+    if outside is not None:
+        return outside
+    path = capture_path / rel
+    if found is None:
+        try:
+            found = _hash_file(path)
+        except OSError as exc:
+            return f"{path}: {_describe(exc)}"
+    want = expected.get("bytes") if isinstance(expected, dict) else None
+    if found["bytes"] != want:
+        return f"{path}: expected {want} bytes, found {found['bytes']}"
+    if found["sha256"] != expected.get("sha256"):
+        return (f"{path}: checksum mismatch: sha256 is {found['sha256'][:16]}..., {CAPTURE_FILE} "
+                f"records {str(expected.get('sha256'))[:16]}...")
+    return None
+
+
 def _preview_bytes(preview) -> bytes:
     """PNG bytes from PNG bytes, a path to a PNG, or an (H, W, 3|4) uint8 image."""
     if isinstance(preview, (bytes, bytearray, memoryview)):
@@ -953,9 +983,8 @@ class Library:
 
     def _import_capture(self, other: Library, capture: Capture) -> Imported:
         subject_id = capture.subject_id
-        problem = capture.error or other._check_capture(capture, parse=False).problem
-        if problem is not None:
-            return Imported(subject_id, capture.id, "damaged", problem=problem)
+        if capture.error is not None:
+            return Imported(subject_id, capture.id, "damaged", problem=capture.error)
         with self._lock():
             self._stage("import-locked")
             self._clean_staging()
@@ -987,15 +1016,22 @@ class Library:
     def _copy_capture(self, capture: Capture, capture_id: str, record: dict) -> None:
         """Stage ``capture``'s recorded files and ``record`` as capture.json, then rename
         into place as ``capture_id`` (with the lock held)."""
+        where = f"capture {capture.subject_id}/{capture.id}"
+
         def fill(staging: Path) -> None:
             for rel, expected in sorted(capture.files.items()):
-                target = staging / rel
-                target.parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(capture.path / rel, target)
-                found = _hash_file(target, sync=True)
-                if found != {"bytes": expected["bytes"], "sha256": expected["sha256"]}:
-                    raise DamagedCapture(f"capture {capture.subject_id}/{capture.id}: {capture.path / rel} "
-                                         f"changed while it was copied")
+                problem = _outside_problem(capture.path, rel)
+                if problem is None:        # checked on the copy, so the source is read once
+                    target = staging / rel
+                    target.parent.mkdir(parents=True, exist_ok=True)
+                    try:
+                        shutil.copyfile(capture.path / rel, target)
+                    except OSError as exc:
+                        raise DamagedCapture(f"{where}: {capture.path / rel}: {_describe(exc)}") from None
+                    copied = _hash_file(target, sync=True)
+                    problem = _recorded_file_problem(capture.path, rel, expected, copied)
+                if problem is not None:
+                    raise DamagedCapture(f"{where}: {problem}")
             _write_file(staging / CAPTURE_FILE, _json_bytes(record, CAPTURE_FILE))
             for folder, _dirs, _names in os.walk(staging):
                 _fsync_dir(Path(folder))
@@ -1145,24 +1181,10 @@ class Library:
             return Checked(capture.subject_id, capture.id, capture.error)
         count = size = 0
         for rel, expected in sorted(capture.files.items()):
-            if Path(rel).is_absolute() or ".." in Path(rel).parts:
-                return Checked(capture.subject_id, capture.id, f"{where}: {capture.path / CAPTURE_FILE} "
-                               f"records a file outside the capture: {rel!r}", count, size)
-            path = capture.path / rel
-            try:
-                found = _hash_file(path)
-            except OSError as exc:
-                return Checked(capture.subject_id, capture.id, f"{where}: {path}: {_describe(exc)}",
-                               count, size)
-            if not isinstance(expected, dict) or found["bytes"] != expected.get("bytes"):
-                want = expected.get("bytes") if isinstance(expected, dict) else None
-                return Checked(capture.subject_id, capture.id, f"{where}: {path}: expected {want} "
-                               f"bytes, found {found['bytes']}", count, size)
-            if found["sha256"] != expected.get("sha256"):
-                return Checked(capture.subject_id, capture.id, f"{where}: {path}: checksum "
-                               f"mismatch: sha256 is {found['sha256'][:16]}..., {CAPTURE_FILE} "
-                               f"records {str(expected.get('sha256'))[:16]}...", count, size)
-            count, size = count + 1, size + found["bytes"]
+            problem = _recorded_file_problem(capture.path, rel, expected)
+            if problem is not None:
+                return Checked(capture.subject_id, capture.id, f"{where}: {problem}", count, size)
+            count, size = count + 1, size + expected["bytes"]
         if parse:
             from . import gltf
 
