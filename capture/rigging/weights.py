@@ -487,7 +487,7 @@ def limb_envelope(W: np.ndarray, vertices: np.ndarray, grid: VoxelGrid, bones: B
         out[np.ix_(at, joints)] *= t * t * (3.0 - 2.0 * t)               # smoothstep
     empty = out.sum(1) <= 1e-9
     out[empty] = W[empty]
-    return out / out.sum(1, keepdims=True)
+    return out / np.maximum(out.sum(1, keepdims=True), 1e-300)     # an all-zero row stays zero
 
 
 def top_influences(W: np.ndarray, min_weight: float = 0.0):
