@@ -435,16 +435,24 @@ def _import_names(name: str, store, count: int, force: bool) -> list[str]:
     return names
 
 
-def cmd_motions_export(args) -> int:
+def _one_clip(source, store, what: str, **bvh):
+    """The one clip of ``source`` (a stored or default clip's name, or a motion file);
+    ValueError naming ``what`` when the file holds several."""
     from avatars.animation import load_motion
+
+    clips = load_motion(source, store=store, **bvh)
+    if len(clips) != 1:
+        raise ValueError(f"{what}: {source} holds {len(clips)} clips; import the one to use with "
+                         f"'avatar motions import' and name it")
+    return clips[0]
+
+
+def cmd_motions_export(args) -> int:
     from avatars.vrma import write_vrma
 
-    clips = load_motion(args.source, scale=args.scale, up=args.up, fps=args.fps, store=_motion_store(args))
-    if len(clips) != 1:
-        raise ValueError(f"{args.source} holds {len(clips)} clips; import the one to export with "
-                         f"'avatar motions import' and name it")
-    out = write_vrma(args.out, clips[0])
-    print(f"wrote {out}: {clips[0].name!r} as VRM Animation ({clips[0].duration:.2f} s), for any VRM avatar")
+    clip = _one_clip(args.source, _motion_store(args), "export", scale=args.scale, up=args.up, fps=args.fps)
+    out = write_vrma(args.out, clip)
+    print(f"wrote {out}: {clip.name!r} as VRM Animation ({clip.duration:.2f} s), for any VRM avatar")
     return 0
 
 
@@ -635,15 +643,7 @@ def _report_run(what: str, out: dict) -> None:
 def cmd_play(args) -> int:
     from runtime.app import play
 
-    motion = None
-    if args.motion:
-        from avatars.animation import load_motion
-
-        clips = load_motion(args.motion, store=_motion_store_at(args.motions_dir))
-        if len(clips) != 1:
-            raise ValueError(f"--motion {args.motion}: it holds {len(clips)} clips; import the one to "
-                             f"play with 'avatar motions import' and name it")
-        motion = clips[0]
+    motion = _one_clip(args.motion, _motion_store_at(args.motions_dir), "--motion") if args.motion else None
     out = play(args.avatar, clip=args.clip, record=args.record, frames=args.frames,
                window=args.window, size=args.size, motion=motion)
     _report_run(f"played {args.avatar} ({out.get('clip')})", out)
@@ -664,19 +664,13 @@ def cmd_crowd(args) -> int:
 
 def _crowd_motions(pairs, store_dir) -> dict:
     """{slot: Clip} from ``--motion SLOT=CLIP`` (a stored clip's name or a motion file)."""
-    from avatars.animation import load_motion
-
     store = _motion_store_at(store_dir)
     out = {}
     for pair in pairs:
         slot, eq, source = pair.partition("=")
         if not eq or not slot or not source:
             raise ValueError(f"--motion {pair!r}: expected SLOT=CLIP, e.g. walk=walk02")
-        clips = load_motion(source, store=store)
-        if len(clips) != 1:
-            raise ValueError(f"--motion {pair!r}: {source} holds {len(clips)} clips; import the one "
-                             f"to use with 'avatar motions import' and name it")
-        out[slot] = clips[0]
+        out[slot] = _one_clip(source, store, f"--motion {pair!r}")
     return out
 
 
