@@ -645,7 +645,7 @@ def cmd_play(args) -> int:
 
     motion = _one_clip(args.motion, _motion_store_at(args.motions_dir), "--motion") if args.motion else None
     out = play(args.avatar, clip=args.clip, record=args.record, frames=args.frames,
-               window=args.window, size=args.size, motion=motion)
+               window=args.window, size=args.size, motion=motion, skinning=_skinning(args))
     _report_run(f"played {args.avatar} ({out.get('clip')})", out)
     return 0
 
@@ -656,7 +656,7 @@ def cmd_crowd(args) -> int:
     motions = _crowd_motions(args.motion or (), args.motions_dir)
     out = crowd(library=args.library, count=args.count, seed=args.seed, window=args.window,
                 record=args.record, frames=args.frames, size=args.size, captures=args.captures,
-                gltf=tuple(args.gltf or ()), motions=motions)
+                gltf=tuple(args.gltf or ()), motions=motions, skinning=_skinning(args))
     _report_run(f"crowd of {out.get('count')} characters ({out.get('kinds')} avatars from "
                 f"{out.get('source')})", out)
     return 0
@@ -678,8 +678,13 @@ def cmd_bench_runtime(args) -> int:
     from runtime.app import bench_runtime
 
     bench_runtime(count=args.count, json=args.json, frames=args.frames, near=args.near,
-                  size=args.size, library=args.library)
+                  size=args.size, library=args.library, skinning=_skinning(args))
     return 0
+
+
+def _skinning(args) -> str:
+    """The renderer's skinning method from ``--skinning`` (linear | dq)."""
+    return {"linear": "linear", "dq": "dual_quaternion"}[args.skinning]
 
 
 def cmd_reconstruct(args) -> int:
@@ -887,11 +892,17 @@ def build_parser() -> argparse.ArgumentParser:
     with_texture(s)
     s.set_defaults(func=cmd_rig)
 
+    def with_skinning(parser):
+        parser.add_argument("--skinning", choices=("linear", "dq"), default="linear",
+                            help="how a vertex blends its bones: linear (as glTF viewers do; default) "
+                                 "or dq, dual quaternions (twisted and bent joints keep their girth)")
+
     def with_view(parser):
         parser.add_argument("--window", action="store_true", help="open a window (needs a display)")
         parser.add_argument("--record", help="headless recording: OUT.mp4 or a folder of PNGs")
         parser.add_argument("--frames", type=int, help="frames to render (default 90 headless)")
         parser.add_argument("--size", default="640x480", help="WIDTHxHEIGHT (default 640x480)")
+        with_skinning(parser)
         return parser
 
     s = with_view(sub.add_parser("play", help="play one character, in a window or headless"))
@@ -927,6 +938,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", default="640x480")
     s.add_argument("--library", help="use avatars from this library (default: CesiumMan-sized)")
     s.add_argument("--json", action="store_true")
+    with_skinning(s)
     s.set_defaults(func=cmd_bench_runtime)
 
     mot = sub.add_parser("motions", help="motion clips: list, import, retarget")

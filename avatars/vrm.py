@@ -62,6 +62,7 @@ from motions.quat import multiply, rotate, to_matrix
 from .avatar import Avatar
 from .measurements import area_and_volume
 from .simplify import SimplifyReport
+from .skinning import blend_transforms
 from .texture import BakeReport, BakeSettings
 
 #: The bake :func:`to_vrm_bytes` does by default.
@@ -183,7 +184,9 @@ def _hand_tip(avatar: Avatar, hand: int, wrist: np.ndarray) -> np.ndarray | None
 def vrm_tpose(avatar: Avatar) -> tuple[Avatar, TPoseReport]:
     """``avatar`` re-posed into the VRM T-pose and bound in it (see the module doc).
     Bones that are not VRM humanoid bones (fingers, twist bones of an imported rig)
-    keep their pose relative to their parents."""
+    keep their pose relative to their parents. The mesh is re-posed by linear blending,
+    as VRM viewers will skin it (dual quaternions grew the T-pose's volume more: +0.47
+    against +0.25 % on MakeHuman, +2.9 against +2.2 % on the parametric human)."""
     skel = avatar.skeleton
     bones = _bones(skel)
     rest = skel.rest_positions.astype(np.float64)
@@ -226,7 +229,7 @@ def vrm_tpose(avatar: Avatar) -> tuple[Avatar, TPoseReport]:
     m[:, :3, :3] = r
     m[:, :3, 3] = posed - np.einsum("jab,jb->ja", r, rest)
     mesh = avatar.mesh
-    blend = np.einsum("vk,vkij->vij", mesh.weights.astype(np.float64), m[mesh.joints.astype(np.intp)])
+    blend = blend_transforms(mesh.joints, mesh.weights, m)
     v = np.einsum("vij,vj->vi", blend[:, :3, :3], mesh.vertices.astype(np.float64)) + blend[:, :3, 3]
     n = np.einsum("vij,vj->vi", blend[:, :3, :3], mesh.vertex_normals.astype(np.float64))
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)

@@ -14,7 +14,10 @@ a raised camera at 640x480. For each N, in one run on one context:
   others play the baked clip (the CPU only writes their instance attributes); the
   baked animation is resolved into a bone palette by a GPU pass (the default);
 * +lod+baked-vs: the same, with the vertex shader interpolating the baked texture per
-  influence instead (``RenderSettings(baked_palette=False)``), for comparison.
+  influence instead (``RenderSettings(baked_palette=False)``), for comparison;
+* instanced-dq, +lod+baked-dq: instanced and +lod+baked with dual-quaternion skinning
+  (``RenderSettings(skinning="dual_quaternion")``: each influence's matrix becomes a
+  dual quaternion in the vertex shader), against their linear-blend rows.
 
 Frame time = CPU animation update + draw calls + glFinish, of ``--frames`` frames
 after two warm-up frames, the modes taking turns frame by frame (other processes on
@@ -88,9 +91,11 @@ def crowd(n: int, spacing: float = 1.6):
 
 
 class Scene:
-    def __init__(self, r: Renderer, av, clip, r_vs: Renderer | None = None):
+    def __init__(self, r: Renderer, av, clip, variants: dict | None = None):
+        """variants: {mode suffix: Renderer}: "lod+baked-vs" draws "lod+baked" with
+        the renderer of suffix "-vs"."""
         self.r, self.av, self.clip = r, av, clip
-        self.vs = Scene(r_vs, av, clip) if r_vs is not None else None
+        self.variants = {k: Scene(v, av, clip) for k, v in (variants or {}).items()}
         self.full = r.add_mesh(av.mesh)
         self.lod = r.add_mesh(build_lods(av.mesh, cache=Path(tempfile.gettempdir()) / "rapid-avatar-bench"))
         self.single = r.add_mesh(av.mesh)       # vertices rewritten per character (naive)
@@ -102,9 +107,14 @@ class Scene:
         root[:, [0, 2]] = self.clip.root_translation[0, [0, 2]]
         return skinning_matrices(forward_kinematics(self.av.skeleton, rot, root), self.ib)
 
+    def renderer(self, mode) -> Renderer:
+        base, _, suffix = mode.rpartition("-")
+        return self.variants["-" + suffix].r if base and "-" + suffix in self.variants else self.r
+
     def frame(self, mode, t, pos, heading, phase, tint, cam, near):
-        if mode == "lod+baked-vs":
-            return self.vs.frame("lod+baked", t, pos, heading, phase, tint, cam, near)
+        base, _, suffix = mode.rpartition("-")
+        if base and "-" + suffix in self.variants:
+            return self.variants["-" + suffix].frame(base, t, pos, heading, phase, tint, cam, near)
         r = self.r
         if mode == "empty":
             r.begin_frame(cam)
@@ -153,7 +163,7 @@ class Scene:
         return update
 
 
-MODES = ("naive", "instanced", "lod", "lod+baked", "lod+baked-vs")
+MODES = ("naive", "instanced", "lod", "lod+baked", "lod+baked-vs", "instanced-dq", "lod+baked-dq")
 
 
 def run_interleaved(scene, modes, n, frames, near, naive_frames):
@@ -178,8 +188,7 @@ def run_interleaved(scene, modes, n, frames, near, naive_frames):
                 times[mode].append(dt)
                 updates[mode].append(u)
                 cpu[mode].append(dc)
-                r = scene.vs.r if mode == "lod+baked-vs" else scene.r
-                stats[mode] = r.stats
+                stats[mode] = scene.renderer(mode).stats
     return {m: (min(times[m]) * 1000, statistics.median(times[m]) * 1000,
                 statistics.median(updates[m]) * 1000, statistics.median(cpu[m]) * 1000, stats[m])
             for m in modes}
@@ -196,12 +205,13 @@ def main(argv=None):
     a = ap.parse_args(argv)
     w, h = (int(x) for x in a.size.lower().split("x"))
     name, av, clip = load_character()
-    with GLContext(w, h) as g, Renderer(g) as r, Renderer(g, RenderSettings(baked_palette=False)) as r_vs:
+    with GLContext(w, h) as g, Renderer(g) as r, Renderer(g, RenderSettings(baked_palette=False)) as r_vs, \
+            Renderer(g, RenderSettings(skinning="dual_quaternion")) as r_dq:
         print(f"GL renderer: {g.renderer_name}  ({g.ctx.info['GL_VERSION']})")
         print(f"machine: {machine.describe()} (other processes share these cores: compare rows of one run)")
         print(f"character: {name}, {av.mesh.vertex_count:,} vertices, {av.mesh.face_count:,} triangles, "
               f"{av.skeleton.joint_count} joints; frame {w}x{h}")
-        scene = Scene(r, av, clip, r_vs)
+        scene = Scene(r, av, clip, {"-vs": r_vs, "-dq": r_dq})
         levels = ", ".join(f"L{i} {m.vertex_count} v / {m.max_influences} infl"
                            for i, m in enumerate(scene.lod.meshes))
         switch = ", ".join(f"{p:.0f}" for p in scene.lod.switch_pixels)

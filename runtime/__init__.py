@@ -8,6 +8,8 @@ Crowds: :class:`Population` (avatars from the library or glTF, clips retargeted 
 the command line calls: :func:`play`, :func:`crowd`, :func:`bench_runtime`.
 """
 
+from avatars.skinning import SKINNING_METHODS, dual_quaternions
+
 from .animation import AnimationError, AnimationSettings, LocomotionClips  # noqa: I001 (after rendering)
 from .app import AppError, Recorder, bench_runtime, crowd, play
 from .baked import BakedAnimation, BakeError, bake_clips
@@ -27,7 +29,8 @@ __all__ = [
     "BakeError", "BakedAnimation", "Camera", "CameraError", "FlyControls", "FrameStats", "FrameTimer",
     "GLContext", "GLError", "GpuBake", "GpuMesh", "InputState", "LodError", "LodSettings", "Lods",
     "NoDisplayError", "OrbitControls", "RenderError", "RenderSettings", "Renderer", "bake_clips",
-    "build_lods", "check_error", "cpu_skin", "instance_matrices", "pose_bones", "skinning_matrices",
+    "SKINNING_METHODS", "build_lods", "check_error", "cpu_skin", "dual_quaternions", "instance_matrices",
+    "pose_bones", "skinning_matrices",
     # crowds and applications
     "AnimationError", "AnimationSettings", "AppError", "Crowd", "CrowdError", "CrowdScene", "FootPlantError",
     "FootPlantSettings", "FootPlanter", "GazeController", "GazeError", "GazeRig", "GazeSettings",

@@ -23,7 +23,7 @@ import numpy as np
 from .camera import Camera, OrbitControls
 from .gl import GLContext, NoDisplayError, RenderError
 from .population import Population, load_gltf_kind, make_kind, mannequin_avatar, motion_set
-from .renderer import FrameTimer, Renderer
+from .renderer import FrameTimer, Renderer, RenderSettings
 from .scene import CrowdScene, SceneSettings
 from .skinning import instance_matrices
 
@@ -153,16 +153,18 @@ def _loop(gl: GLContext, frames, record, fps, step) -> dict:
 
 
 def play(avatar_path, clip=None, record=None, frames: int | None = None, window: bool = False,
-         size=(640, 480), fps: float = 30.0, motion=None) -> dict:
+         size=(640, 480), fps: float = 30.0, motion=None, skinning: str = "linear") -> dict:
     """Play one character: a clip of its own file (by name; default its first), or one
     of the default motion set (idle, walk, run, jump, turn) retargeted onto it, or
     ``motion`` (a motions.Clip on any humanoid skeleton: an imported take) retargeted
     onto it. The clip loops with its root motion carried over, the camera following.
+    skinning: :attr:`RenderSettings.skinning` ("linear" or "dual_quaternion").
     Returns a summary dict (frames, seconds, frame_ms, clip, record)."""
     from avatars import gltf
     from motions.defaults import CLIP_NAMES
 
     size = parse_size(size)
+    render_settings = RenderSettings(skinning=skinning)
     path = Path(avatar_path)
     if not path.is_file():
         raise FileNotFoundError(f"avatar {str(path)!r} does not exist")
@@ -200,7 +202,7 @@ def play(avatar_path, clip=None, record=None, frames: int | None = None, window:
     height = float(hi[1] - lo[1])
     orbit = OrbitControls(target=np.array([0.0, 0.55 * height, 0.0]), distance=2.6 * height, yaw=0.6,
                           pitch=0.15)
-    with _context(size, window, f"rapid-avatar: {path.name}") as gl, Renderer(gl) as r:
+    with _context(size, window, f"rapid-avatar: {path.name}") as gl, Renderer(gl, render_settings) as r:
         from .lod import build_lods
 
         mesh = r.add_mesh(build_lods(avatar.mesh))
@@ -258,19 +260,23 @@ def _population(library, count, seed, captures, gltf=(), guests: float = 0.0, cl
 
 def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, record=None,
           frames: int | None = None, size=(640, 480), captures: str = "latest", gltf=(),
-          fps: float = 30.0, settings: SceneSettings | None = None, ground=None, motions=None) -> dict:
+          fps: float = 30.0, settings: SceneSettings | None = None, ground=None, motions=None,
+          skinning: str = "linear") -> dict:
     """A crowd walking, running and jumping and looking at a moving target (see
     :class:`runtime.scene.CrowdScene`). library: a library folder (None: the default
     library; without one, built-in mannequins). gltf: rigged glTF files whose
     characters join the crowd. motions: {slot: Clip} replacing clips of the default
-    set (:func:`runtime.population.motion_set`). Returns a summary dict."""
+    set (:func:`runtime.population.motion_set`). skinning: :attr:`RenderSettings.skinning`.
+    Returns a summary dict."""
     size = parse_size(size)
+    render_settings = RenderSettings(skinning=skinning)
     if count < 1:
         raise AppError(f"count {count}: need at least one character")
     if not window and record is None and frames is None:
         frames = 90
     orbit = None
-    with _context(size, window, "rapid-avatar crowd") as gl, Renderer(gl) as r:    # no display: fail first
+    # The context first: without a display this fails before anything is loaded.
+    with _context(size, window, "rapid-avatar crowd") as gl, Renderer(gl, render_settings) as r:
         clips = motion_set(motions) if motions else None
         pop, source = _population(library, count, seed, captures, gltf, clips=clips)
         scene = CrowdScene(pop, settings or SceneSettings(), seed=seed, ground=ground)
@@ -311,15 +317,17 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
 
 def bench_runtime(count: int = 1000, json: bool = False, frames: int = 60, near: int = 200,
                   size=(640, 480), library=None, ik: bool = True, gaze: bool = True,
-                  render: bool = True, seed: int = 0) -> dict:
+                  render: bool = True, seed: int = 0, skinning: str = "linear") -> dict:
     """CPU update time per frame (steering, locomotion, sample + blend, IK, gaze, FK,
     bones) and headless frame time (update + upload + draw + glFinish) for ``count``
     characters, the ``near`` nearest with CPU animation and IK/gaze, the rest baked.
     The characters are CesiumMan-sized (CesiumMan itself from ../shared/data when
     present, else the built-in mannequin) unless ``library`` is given.
+    skinning: :attr:`RenderSettings.skinning`.
     Returns at least count, update_ms, frame_ms, renderer; prints a line (or the JSON
     object when ``json``)."""
     size = parse_size(size)
+    render_settings = RenderSettings(skinning=skinning)
     if library is not None:
         pop, source = _population(library, count, seed, "latest")
     else:
@@ -333,12 +341,13 @@ def bench_runtime(count: int = 1000, json: bool = False, frames: int = 60, near:
     scene = CrowdScene(pop, settings, seed=seed)
     dt = 1 / 60
     result = {"count": int(count), "near": int(min(near, count)), "ik": ik, "gaze": gaze,
-              "character": source, "vertices": int(pop.kinds[0].avatar.mesh.vertex_count)}
+              "character": source, "vertices": int(pop.kinds[0].avatar.mesh.vertex_count),
+              "skinning": skinning}
     warm = 10
     stages: dict = {}
     updates, frame_times = [], []
     if render:
-        with GLContext(*size) as gl, Renderer(gl) as r:
+        with GLContext(*size) as gl, Renderer(gl, render_settings) as r:
             scene.attach(r)
             result["renderer"] = gl.renderer_name
             for f in range(frames + warm):
@@ -369,7 +378,8 @@ def bench_runtime(count: int = 1000, json: bool = False, frames: int = 60, near:
     else:
         fm = f"{result['frame_ms']:.1f} ms" if result["frame_ms"] is not None else "n/a"
         print(f"{count} characters ({result['near']} near, IK {'on' if ik else 'off'}, gaze "
-              f"{'on' if gaze else 'off'}): update {result['update_ms']:.2f} ms/frame, headless frame {fm} "
+              f"{'on' if gaze else 'off'}, {skinning} skinning): update {result['update_ms']:.2f} ms/frame, "
+              f"headless frame {fm} "
               f"({result['renderer']})")
         print("  stages (ms): " + ", ".join(f"{k} {v:.3f}" for k, v in result["stages_ms"].items()))
     return result

@@ -47,21 +47,22 @@ def check_error(ctx: moderngl.Context, where: str) -> None:
 _INCLUDE = re.compile(r'^[ \t]*#include[ \t]+"([^"]+)"[ \t]*$', re.MULTILINE)
 
 
-def shader_source(name: str, _seen: frozenset = frozenset()) -> str:
+def shader_source(name: str, _seen: set | None = None) -> str:
     """The text of ``runtime/shaders/<name>`` (package data) with ``#include "x.glsl"``
-    lines replaced by those files (each at most once per shader)."""
+    lines replaced by those files (each at most once per shader, however deep)."""
     try:
         text = (resources.files("runtime") / "shaders" / name).read_text(encoding="utf-8")
     except FileNotFoundError:
         raise RenderError(f"shader {name!r} not found in runtime/shaders/") from None
-    seen = set(_seen | {name})
+    seen = {name} if _seen is None else _seen          # one set for the whole expansion
+    seen.add(name)
 
     def expand(m):
         inc = m.group(1)
         if inc in seen:
             return ""
         seen.add(inc)
-        return shader_source(inc, frozenset(seen))
+        return shader_source(inc, seen)
 
     return _INCLUDE.sub(expand, text)
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from avatars import SkinnedMesh
 from avatars.mesh import vertex_tangents
+from avatars.skinning import check_skinning_method
 from avatars.srgb import srgb_to_linear
 
 from . import lod as _lod
@@ -67,6 +68,12 @@ class RenderSettings:
     takes a slow sampling path: 2x and 16x alike made a frame of a 100- or
     1,000-character crowd 1.5-1.7 times as long on llvmpipe here (29 -> 45 ms, 39 ->
     66 ms). Still pictures (``runtime.preview``) ask for 16.
+
+    skinning: how the vertex shaders blend a vertex's bones (:data:`SKINNING_METHODS`):
+    "linear" (linear-blend skinning, what glTF viewers do) or "dual_quaternion" (Kavan
+    et al. 2008: twisted and bent joints keep their girth; see
+    :mod:`runtime.skinning`). Either applies to every source of bones (CPU matrices,
+    baked animation, the baked palette).
     """
 
     ground: bool = True
@@ -85,6 +92,10 @@ class RenderSettings:
     text_color: tuple = (1.0, 1.0, 1.0, 1.0)
     baked_palette: bool = True
     anisotropy: float | None = None
+    skinning: str = "linear"
+
+    def __post_init__(self):
+        check_skinning_method(self.skinning, RenderError)
 
 
 #: GL_RENDERER names of software rasterisers (where anisotropic filtering is slow).
@@ -473,12 +484,13 @@ class Renderer:
     def _skin_program(self, baked: bool, influences: int, normal_mapped: bool = False,
                       glows: bool = False) -> moderngl.Program:
         """The skinning shader variant (dynamic or baked, 1/2/4 influences, with a normal
-        map, glowing), compiled once."""
+        map, glowing; blending by ``settings.skinning``), compiled once."""
         key = (bool(baked), int(influences), bool(normal_mapped), bool(glows))
         prog = self._skin_programs.get(key)
         if prog is None:
             defines = {"INFLUENCES": key[1]}
-            for name, on in (("BAKED", baked), ("NORMAL_MAP", normal_mapped), ("EMISSIVE", glows)):
+            for name, on in (("BAKED", baked), ("NORMAL_MAP", normal_mapped), ("EMISSIVE", glows),
+                             ("DUAL_QUATERNION", self.settings.skinning == "dual_quaternion")):
                 if on:
                     defines[name] = 1
             prog = self.scope.program("skinned.vert.glsl", "lit.frag.glsl", defines)

@@ -1,9 +1,12 @@
-"""Skinning matrices, the numpy reference for linear-blend skinning, and the texture
-layout the vertex shaders read bone matrices from.
+"""Skinning matrices, the numpy reference of the skinning shaders (linear-blend or
+dual-quaternion), and the texture layout the vertex shaders read bone matrices from.
 
 Bone (skinning) matrix of joint j: ``B_j = G_j @ inverse_bind_j``, with ``G_j`` the
-joint's model-space transform from forward kinematics. A skinned vertex is
-``sum_k w_k B_{j_k} v`` (4 influences). The shaders do the same sum per vertex.
+joint's model-space transform from forward kinematics. A linear-blend skinned vertex
+is ``sum_k w_k B_{j_k} v`` (4 influences). The shaders do the same sum per vertex.
+
+Both blends (linear and dual-quaternion) are :mod:`avatars.skinning`'s; the shaders
+compute the same (``quat.glsl`` for dual quaternions).
 
 Bone texture layout: an RGBA32F texture ``MATRIX_TEXTURE_WIDTH`` (4095) texels wide;
 matrix ``m`` occupies the three texels ``3 m .. 3 m + 2`` in row-major texel order,
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from avatars.skinning import SkinningError, blend_transforms
 from motions import Skeleton, forward_kinematics
 
 #: Texels per matrix (the affine rows) and per row of a matrix texture (a multiple of
@@ -24,10 +28,6 @@ from motions import Skeleton, forward_kinematics
 TEXELS_PER_MATRIX = 3
 MATRIX_TEXTURE_WIDTH = 4095
 MATRICES_PER_ROW = MATRIX_TEXTURE_WIDTH // TEXELS_PER_MATRIX
-
-
-class SkinningError(ValueError):
-    """Bone matrices or instance arrays have the wrong shape or values."""
 
 
 def skinning_matrices(global_transforms, inverse_bind) -> np.ndarray:
@@ -44,13 +44,14 @@ def pose_bones(skeleton: Skeleton, inverse_bind, rotations, root_translation=Non
     return skinning_matrices(forward_kinematics(skeleton, rotations, root_translation), inverse_bind)
 
 
-def cpu_skin(mesh, bones) -> tuple[np.ndarray, np.ndarray]:
-    """Linear-blend skinning in numpy: positions (V, 3) and unit normals (V, 3), float32,
-    of ``mesh`` (a SkinnedMesh) under bone matrices (J, 4, 4)."""
+def cpu_skin(mesh, bones, method: str = "linear") -> tuple[np.ndarray, np.ndarray]:
+    """Skinning in numpy: positions (V, 3) and unit normals (V, 3), float32, of ``mesh``
+    (a SkinnedMesh) under bone matrices (J, 4, 4), blended by ``method``
+    (:data:`avatars.skinning.SKINNING_METHODS`: "linear" or "dual_quaternion")."""
     bones = np.asarray(bones, np.float32)
     if bones.shape != (mesh.joint_count, 4, 4):
         raise SkinningError(f"bones: expected ({mesh.joint_count}, 4, 4), got {bones.shape}")
-    blend = np.einsum("vk,vkij->vij", mesh.weights, bones[mesh.joints.astype(np.intp)])
+    blend = blend_transforms(mesh.joints, mesh.weights, bones, method)
     v = mesh.vertices
     pos = np.einsum("vij,vj->vi", blend[:, :3, :3], v) + blend[:, :3, 3]
     nrm = np.einsum("vij,vj->vi", blend[:, :3, :3], mesh.vertex_normals)

@@ -154,3 +154,27 @@ def test_play_an_imported_take_on_a_character(tmp_path, shared_data, monkeypatch
     assert out["recorded"] == 2 and out["clip"] == "cmu_02_walk"          # not the file's own clip
     with pytest.raises(AppError, match="not both"):
         play(cesium, clip="walk", motion=bvh.read(walk, scale=0.056444), frames=1, record=tmp_path / "r")
+
+
+def test_play_and_bench_with_dual_quaternion_skinning(tmp_path, shared_data, capsys):
+    """``--skinning dq`` reaches the renderer: the same frame of CesiumMan's walk shows
+    the character, differs from linear blending where joints bend, and agrees elsewhere."""
+    import json
+
+    from avatar_cli.main import main
+
+    glb = shared_data / "gltf" / "CesiumMan.glb"
+    for method in ("linear", "dq"):
+        assert main(["play", str(glb), "--record", str(tmp_path / method), "--frames", "4",
+                     "--size", "320x240", "--skinning", method]) == 0
+    lin, dq = frames_of(tmp_path / "linear")[-1], frames_of(tmp_path / "dq")[-1]
+    out = play(glb, record=tmp_path / "again", frames=4, size=SIZE)
+    empty = empty_frame(out["camera"])
+    assert characters_seen(dq, empty, out["camera"], out["positions"], out["height"]) == 1
+    body = [np.abs(f.astype(int) - empty.astype(int)).max(axis=2)[30:] > 24 for f in (lin, dq)]
+    changed = np.abs(lin.astype(int) - dq.astype(int)).max(axis=2)[30:] > 24
+    assert changed.sum() > 0
+    assert changed.sum() < 0.2 * (body[0] | body[1]).sum()
+    assert main(["bench", "runtime", "--count", "10", "--frames", "2", "--near", "3", "--size", "160x128",
+                 "--json", "--skinning", "dq"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["skinning"] == "dual_quaternion"

@@ -12,6 +12,7 @@ import pytest
 from rig_checks import flank_motion
 
 from avatars.measurements import area_and_volume
+from avatars.skinning import blend_transforms
 from capture.rigging import RigError, RigSettings, WeightSettings, rig_mesh
 from capture.rigging import makehuman_truth as mt
 from capture.subjects import HumanShape, MeshingSettings, parametric_human
@@ -167,20 +168,19 @@ def _own_bone_distance(v, joints, dominant, parents) -> np.ndarray:
     return out
 
 
-def _play(avatar, clip):
-    """Linear blend skinning of every frame: yields (vertices, joint positions)."""
+def _play(avatar, clip, skinning="linear"):
+    """Skinning of every frame (linear blending, or ``skinning``): yields (vertices,
+    joint positions)."""
     skel, mesh = avatar.skeleton, avatar.mesh
     world = forward_kinematics(skel, clip.rotations, clip.root_translation)     # (T, J, 4, 4)
     skin = world @ mesh.inverse_bind.astype(np.float64)
-    jt = mesh.joints.astype(np.int64)
-    w = mesh.weights.astype(np.float64)
     rest = mesh.vertices.astype(np.float64)
     for k in range(clip.frame_count):
-        blend = np.einsum("vk,vkij->vij", w, skin[k][jt])
+        blend = blend_transforms(mesh.joints, mesh.weights, skin[k], skinning)
         yield np.einsum("vij,vj->vi", blend[:, :3, :3], rest) + blend[:, :3, 3], world[k, :, :3, 3]
 
 
-def _check_deformation(avatar, clip) -> dict:
+def _check_deformation(avatar, clip, skinning="linear") -> dict:
     skel, mesh = avatar.skeleton, avatar.mesh
     P, idx = skel.rest_positions, skel.index
     limb = float(np.linalg.norm(P[idx["leftLowerLeg"]] - P[idx["leftUpperLeg"]]))      # the thigh
@@ -190,7 +190,7 @@ def _check_deformation(avatar, clip) -> dict:
     d_rest = _own_bone_distance(rest, P, dominant, skel.parents)
     volume0 = area_and_volume(rest, faces)[1]
     far, grow, change = 0.0, 0.0, []
-    for v, joints in _play(avatar, clip):
+    for v, joints in _play(avatar, clip, skinning):
         d = _own_bone_distance(v, joints, dominant, skel.parents)
         far, grow = max(far, float(d.max())), max(grow, float((d - d_rest).max()))
         change.append(area_and_volume(v, faces)[1] / volume0 - 1.0)
@@ -212,6 +212,18 @@ def test_deformation_under_the_default_clips(request, clips, body, clip_name):
     assert r["far"] < r["limb"], f"{what}: a vertex {r['far']:.3f} m from its bone (limb {r['limb']:.3f} m)"
     assert r["grow"] < 0.25 * r["limb"], f"{what}: a vertex {r['grow']:.3f} m farther from its bone than at rest"
     assert r["volume_change"] < 0.10, f"{what}: volume changed by {r['volume_change']:.1%}"
+
+
+@pytest.mark.parametrize("body", ["makehuman", "parametric"])
+def test_dual_quaternions_hold_the_volume_better(request, clips, body):
+    # The same weights, the bones blended as rigid motions (the renderer's
+    # skinning="dual_quaternion"): the jump's deepest crouch lost 6.2 % of MakeHuman's
+    # volume and 5.5 % of the parametric human's by linear blending, 2.7 % by both.
+    avatar = request.getfixturevalue(f"{body}_avatar")
+    clip, _ = retarget(clips["jump"], avatar.skeleton)
+    lbs, dq = (_check_deformation(avatar, clip, m) for m in ("linear", "dual_quaternion"))
+    assert dq["volume_change"] <= 0.6 * lbs["volume_change"], (dq["volume_change"], lbs["volume_change"])
+    assert dq["far"] < dq["limb"] and dq["grow"] < 0.25 * dq["limb"]
 
 
 @pytest.mark.parametrize("clip_name", ["walk", "jump"])

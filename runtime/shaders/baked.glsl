@@ -5,6 +5,8 @@
 // between the two neighbouring frames.
 // anim = (first frame, frame count (negative: clamp instead of loop), fps, time s).
 
+#include "quat.glsl"
+
 uniform sampler2D u_baked;
 uniform int u_centers;
 
@@ -33,12 +35,6 @@ mat4 baked_bone(int j, int row0, int row1, float a) {
     vec4 ts = mix(baked_texel(i0 + 1), baked_texel(i1 + 1), a);
     vec3 c = baked_texel(u_centers + j).xyz;
     vec4 q = normalize(mix(q0, dot(q0, q1) < 0.0 ? -q1 : q1, a));
-    vec3 q2 = q.xyz * 2.0;
-    float xx = q.x * q2.x, yy = q.y * q2.y, zz = q.z * q2.z;
-    float xy = q.x * q2.y, xz = q.x * q2.z, yz = q.y * q2.z;
-    float wx = q.w * q2.x, wy = q.w * q2.y, wz = q.w * q2.z;
-    mat3 r = ts.w * mat3(1.0 - yy - zz, xy + wz, xz - wy,
-                         xy - wz, 1.0 - xx - zz, yz + wx,
-                         xz + wy, yz - wx, 1.0 - xx - yy);
+    mat3 r = ts.w * quat_to_mat3(q);
     return mat4(vec4(r[0], 0.0), vec4(r[1], 0.0), vec4(r[2], 0.0), vec4(ts.xyz - r * c, 1.0));
 }

@@ -1,4 +1,5 @@
-// Linear-blend skinning (up to 4 influences), instanced.
+// Linear-blend or (DUAL_QUATERNION) dual-quaternion skinning, up to 4 influences,
+// instanced.
 // Default: instance i's bone matrices are matrices i_anim.x * J .. + J-1 of the bone
 //   texture u_matrices (uploaded once per frame for all instances of the mesh, or
 //   resolved from baked animation by the palette pass).
@@ -6,6 +7,7 @@
 // BAKED: the vertex shader itself reads the baked animation texture u_baked by the
 //   instance's i_anim = (first frame, frame count, fps, time) (see baked.glsl).
 #include "common.glsl"
+#include "quat.glsl"
 #ifdef BAKED
 #include "baked.glsl"
 #endif
@@ -58,6 +60,18 @@ void main() {
 #endif
     // INFLUENCES (4, 2 or 1) is the level's largest influence count: far levels keep
     // fewer (runtime/lod.py), and each influence dropped saves a quarter of the work.
+#ifdef DUAL_QUATERNION
+    DualBlend acc = DualBlend(vec4(0.0), vec4(0.0), 0.0);
+    dq_add(acc, bone_matrix(j.x), a_weights.x);
+#if INFLUENCES > 1
+    dq_add(acc, bone_matrix(j.y), a_weights.y);
+#endif
+#if INFLUENCES > 2
+    dq_add(acc, bone_matrix(j.z), a_weights.z);
+    dq_add(acc, bone_matrix(j.w), a_weights.w);
+#endif
+    mat4 skin = dq_matrix(acc);
+#else
     mat4 skin = a_weights.x * bone_matrix(j.x);
 #if INFLUENCES > 1
     skin += a_weights.y * bone_matrix(j.y);
@@ -65,6 +79,7 @@ void main() {
 #if INFLUENCES > 2
     skin += a_weights.z * bone_matrix(j.z);
     skin += a_weights.w * bone_matrix(j.w);
+#endif
 #endif
     vec4 world = i_model * (skin * vec4(a_position, 1.0));
     v_world = world.xyz;
