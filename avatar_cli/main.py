@@ -656,7 +656,7 @@ def cmd_crowd(args) -> int:
     motions = _crowd_motions(args.motion or (), args.motions_dir)
     out = crowd(library=args.library, count=args.count, seed=args.seed, window=args.window,
                 record=args.record, frames=args.frames, size=args.size, captures=args.captures,
-                gltf=tuple(args.gltf or ()), motions=motions, skinning=_skinning(args))
+                gltf=tuple(args.gltf or ()), motions=motions, skinning=_skinning(args), scene=args.scene)
     _report_run(f"crowd of {out.get('count')} characters ({out.get('kinds')} avatars from "
                 f"{out.get('source')})", out)
     return 0
@@ -678,7 +678,7 @@ def cmd_bench_runtime(args) -> int:
     from runtime.app import bench_runtime
 
     bench_runtime(count=args.count, json=args.json, frames=args.frames, near=args.near,
-                  size=args.size, library=args.library, skinning=_skinning(args))
+                  size=args.size, library=args.library, skinning=_skinning(args), scene=args.scene)
     return 0
 
 
@@ -927,6 +927,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "be one cycle (import with --trim A:B --loop)")
     s.add_argument("--motions", dest="motions_dir", help="folder of imported motions (default "
                    "$AVATAR_MOTIONS or ./avatar-motions)")
+    s.add_argument("--scene", help="a scene file (JSON): obstacles (circles, boxes), waypoints, bounds; "
+                                   "the crowd walks between the waypoints around the obstacles")
     s.set_defaults(func=cmd_crowd)
 
     bench = sub.add_parser("bench", help="benchmarks")
@@ -938,6 +940,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--size", default="640x480")
     s.add_argument("--library", help="use avatars from this library (default: CesiumMan-sized)")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--scene", help="a scene file (obstacles, waypoints), as crowd takes")
     with_skinning(s)
     s.set_defaults(func=cmd_bench_runtime)
 

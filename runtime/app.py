@@ -258,30 +258,47 @@ def _population(library, count, seed, captures, gltf=(), guests: float = 0.0, cl
     return pop, source
 
 
+def _with_layout(settings: SceneSettings, scene) -> SceneSettings:
+    """``settings`` with the layout of ``scene`` (a scene file, a SceneLayout or None)."""
+    if scene is None:
+        return settings
+    from dataclasses import replace
+
+    from .navigation import SceneLayout, read_scene
+
+    return replace(settings, layout=scene if isinstance(scene, SceneLayout) else read_scene(scene))
+
+
 def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, record=None,
           frames: int | None = None, size=(640, 480), captures: str = "latest", gltf=(),
           fps: float = 30.0, settings: SceneSettings | None = None, ground=None, motions=None,
-          skinning: str = "linear") -> dict:
+          skinning: str = "linear", scene=None) -> dict:
     """A crowd walking, running and jumping and looking at a moving target (see
     :class:`runtime.scene.CrowdScene`). library: a library folder (None: the default
     library; without one, built-in mannequins). gltf: rigged glTF files whose
     characters join the crowd. motions: {slot: Clip} replacing clips of the default
     set (:func:`runtime.population.motion_set`). skinning: :attr:`RenderSettings.skinning`.
-    Returns a summary dict."""
+    scene: a scene file (obstacles, waypoints, bounds: :func:`runtime.navigation.read_scene`)
+    or a :class:`runtime.navigation.SceneLayout`. Returns a summary dict."""
     size = parse_size(size)
     render_settings = RenderSettings(skinning=skinning)
     if count < 1:
         raise AppError(f"count {count}: need at least one character")
     if not window and record is None and frames is None:
         frames = 90
+    settings = _with_layout(settings or SceneSettings(), scene)
     orbit = None
     # The context first: without a display this fails before anything is loaded.
     with _context(size, window, "rapid-avatar crowd") as gl, Renderer(gl, render_settings) as r:
         clips = motion_set(motions) if motions else None
         pop, source = _population(library, count, seed, captures, gltf, clips=clips)
-        scene = CrowdScene(pop, settings or SceneSettings(), seed=seed, ground=ground)
-        print(f"crowd: {pop.count} characters of {len(pop.kinds)} avatars from {source}", file=sys.stderr)
-        scene.attach(r)
+        world = CrowdScene(pop, settings, seed=seed, ground=ground)
+        layout = settings.layout
+        where = "" if layout is None else \
+            f" among {layout.obstacles.count} obstacles, {len(world.navigation.waypoints)} waypoints"
+        print(f"crowd: {pop.count} characters of {len(pop.kinds)} avatars from {source}{where}",
+              file=sys.stderr)
+        world.attach(r)
         upd = []
         last = {}
 
@@ -289,7 +306,7 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
             nonlocal orbit
             if not gl.headless:
                 if orbit is None:
-                    cam0 = scene.default_camera(size, 0.0)
+                    cam0 = world.default_camera(size, 0.0)
                     eye, tgt = np.array(cam0.eye), np.array(cam0.target)
                     off = eye - tgt
                     orbit = OrbitControls(target=tgt, distance=float(np.linalg.norm(off)),
@@ -298,17 +315,19 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
                 orbit.update(inp, dt)
                 cam = orbit.camera(size)
             else:
-                cam = scene.default_camera(size)
-            scene.update(dt, eye=cam.eye)
+                cam = world.default_camera(size)
+            world.update(dt, eye=cam.eye)
             last["camera"] = cam
-            upd.append(scene.timings["total"])
-            scene.render(r, cam, text=f"{fps_now:4.0f} fps  {scene.count} characters  "
-                                     f"update {scene.timings['total']:.1f} ms")
+            upd.append(world.timings["total"])
+            world.render(r, cam, text=f"{fps_now:4.0f} fps  {world.count} characters  "
+                                     f"update {world.timings['total']:.1f} ms")
 
         out = _loop(gl, frames, record, fps, step)
-    out.update(count=pop.count, kinds=len(pop.kinds), source=source,
+    obstacles = world.navigation.obstacles if world.navigation is not None else None
+    out.update(count=pop.count, kinds=len(pop.kinds), source=source, obstacles=obstacles,
+               goals_reached=int(world.crowd.goals_reached.sum()),
                update_ms=statistics.median(upd) if upd else 0.0, camera=last.get("camera"),
-               positions=scene.origin.copy() if hasattr(scene, "origin") else None)
+               positions=world.origin.copy() if hasattr(world, "origin") else None)
     return out
 
 
@@ -317,13 +336,14 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
 
 def bench_runtime(count: int = 1000, json: bool = False, frames: int = 60, near: int = 200,
                   size=(640, 480), library=None, ik: bool = True, gaze: bool = True,
-                  render: bool = True, seed: int = 0, skinning: str = "linear") -> dict:
+                  render: bool = True, seed: int = 0, skinning: str = "linear", scene=None) -> dict:
     """CPU update time per frame (steering, locomotion, sample + blend, IK, gaze, FK,
     bones) and headless frame time (update + upload + draw + glFinish) for ``count``
     characters, the ``near`` nearest with CPU animation and IK/gaze, the rest baked.
     The characters are CesiumMan-sized (CesiumMan itself from ../shared/data when
     present, else the built-in mannequin) unless ``library`` is given.
-    skinning: :attr:`RenderSettings.skinning`.
+    skinning: :attr:`RenderSettings.skinning`. scene: a scene file or layout (obstacles
+    and waypoints, as :func:`crowd` takes).
     Returns at least count, update_ms, frame_ms, renderer; prints a line (or the JSON
     object when ``json``)."""
     size = parse_size(size)
@@ -337,12 +357,12 @@ def bench_runtime(count: int = 1000, json: bool = False, frames: int = 60, near:
         else:
             kind, source = make_kind(mannequin_avatar(), "mannequin"), "mannequin"
         pop = Population([kind], np.zeros(count, np.int64), np.ones(count), None)
-    settings = SceneSettings(near_count=near, ik=ik, gaze=gaze)
+    settings = _with_layout(SceneSettings(near_count=near, ik=ik, gaze=gaze), scene)
     scene = CrowdScene(pop, settings, seed=seed)
     dt = 1 / 60
     result = {"count": int(count), "near": int(min(near, count)), "ik": ik, "gaze": gaze,
               "character": source, "vertices": int(pop.kinds[0].avatar.mesh.vertex_count),
-              "skinning": skinning}
+              "skinning": skinning, "obstacles": settings.layout.obstacles.count if settings.layout else 0}
     warm = 10
     stages: dict = {}
     updates, frame_times = [], []

@@ -12,13 +12,17 @@ goal, wander angle. Per frame:
   :class:`scipy.spatial.cKDTree` query; the avoidance push grows as the collision
   nears, along the separation at the moment of closest approach; Karamouzas, Skinner
   and Guy 2014 use the same time-to-collision idea), plus *separation* for agents
-  already touching, and a soft wall at the bounds. The result goes to
+  already touching, and a soft wall at the bounds. With static obstacles
+  (:class:`runtime.navigation.Navigation`) goals are waypoints, the way to them comes
+  from their flow fields (around every obstacle), and bodies within their personal
+  space of an obstacle are pushed off it. The result goes to
   :class:`runtime.locomotion.Locomotion`, which turns and accelerates within its limits
   and moves each agent by its animation's root motion.
 - :meth:`Crowd.resolve_overlaps` then projects overlapping bodies apart (a few
   vectorised Jacobi passes over the overlapping pairs from ``cKDTree.query_pairs``),
-  so that no two bodies interpenetrate by more than a small tolerance: the foot-plant
-  IK absorbs the few millimetres this moves a near character.
+  so that no two bodies interpenetrate by more than a small tolerance, and moves any
+  body still inside an obstacle onto its surface: the foot-plant IK absorbs the few
+  millimetres this moves a near character.
 """
 
 from __future__ import annotations
@@ -49,6 +53,8 @@ class SteeringSettings:
     separation_strength: m/s of push per metre of interpenetration (plus margin).
     personal_space: metres added to the radii for separation.
     projection_iterations: Jacobi passes of :meth:`Crowd.resolve_overlaps`.
+    waypoint_radius: with navigation, a waypoint this close counts as reached (wider
+        than goal_radius: many agents share a waypoint and cannot all stand on it).
     """
 
     bounds: tuple | None = (-20.0, -20.0, 20.0, 20.0)
@@ -64,6 +70,7 @@ class SteeringSettings:
     personal_space: float = 0.15
     wall_distance: float = 1.0
     projection_iterations: int = 12
+    waypoint_radius: float = 2.0
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -79,10 +86,13 @@ class Crowd:
 
     position: (N, 2) x, z metres; radius: (N,) or scalar body radius; desired_speed:
     (N,) or scalar m/s; goal: (N, 2) or None (random goals in the bounds).
+    navigation: a :class:`runtime.navigation.Navigation` (obstacles, waypoint flow
+    fields): goals are then its waypoints (``goal`` is ignored), each agent heading to
+    ``waypoint`` (N,).
     """
 
     def __init__(self, position, radius=0.3, desired_speed=1.3, goal=None,
-                 settings: SteeringSettings = SteeringSettings(), seed: int = 0):
+                 settings: SteeringSettings = SteeringSettings(), seed: int = 0, navigation=None):
         p = np.array(position, np.float64)
         if p.ndim != 2 or p.shape[1] != 2:
             raise CrowdError(f"position: expected (N, 2) x, z, got {p.shape}")
@@ -94,7 +104,13 @@ class Crowd:
         self.desired_speed = np.broadcast_to(np.asarray(desired_speed, np.float64), (n,)).copy()
         if np.any(self.radius <= 0) or np.any(self.desired_speed < 0):
             raise CrowdError("radius must be > 0 and desired_speed >= 0 for every agent")
-        self.goal = self.random_points(n) if goal is None else np.array(goal, np.float64).reshape(n, 2)
+        self.navigation = navigation
+        if navigation is not None:
+            self.waypoint = self.rng.integers(0, len(navigation.waypoints), n)
+            self.goal = navigation.waypoints[self.waypoint].copy()
+        else:
+            self.waypoint = None
+            self.goal = self.random_points(n) if goal is None else np.array(goal, np.float64).reshape(n, 2)
         self.wander = self.rng.uniform(-np.pi, np.pi, n)
         self.velocity = np.zeros((n, 2))
         self.goals_reached = np.zeros(n, np.int64)
@@ -150,16 +166,9 @@ class Crowd:
             self.velocity = np.asarray(velocity, np.float64)
         p, v = self.position, self.velocity
         # goal seeking (new goals for agents that arrived)
-        to_goal = self.goal - p
-        dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
-        arrived = dist < s.goal_radius
-        if np.any(arrived):
-            self.goal[arrived] = self.random_points(int(arrived.sum()))
-            self.goals_reached[arrived] += 1
-            to_goal = self.goal - p
-            dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+        dist, way = self._way_to_goals()
         speed = self.desired_speed * np.minimum(1.0, dist / s.arrive_distance)
-        want = to_goal / np.maximum(dist, 1e-9)[:, None] * speed[:, None]
+        want = way * speed[:, None]
         # wandering
         self.wander += self.rng.normal(0.0, s.wander_rate * np.sqrt(max(dt, 1e-9)), n)
         self.wander = np.clip(self.wander, -1.2, 1.2)
@@ -195,6 +204,11 @@ class Crowd:
             push = s.separation_strength * np.maximum(pen, 0.0) / np.maximum(d, 1e-9)
             want[:, 0] += (sx * mag - xx * push).sum(axis=1)
             want[:, 1] += (sz * mag - xz * push).sum(axis=1)
+        # static obstacles: pushed off within the personal space
+        if self.navigation is not None and self.navigation.obstacles.count:
+            sd, nrm = self.navigation.obstacles.signed_distance(p)
+            pen = np.maximum(self.radius + s.personal_space - sd, 0.0)
+            want += s.separation_strength * pen[:, None] * nrm
         # soft walls
         if s.bounds is not None:
             b0 = np.array(s.bounds[:2])
@@ -204,6 +218,40 @@ class Crowd:
         top = np.maximum(self.desired_speed * 1.25, 0.3)
         norm = np.hypot(want[:, 0], want[:, 1])
         return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
+
+    def _way_to_goals(self) -> tuple[np.ndarray, np.ndarray]:
+        """Distance (N,) left to each agent's goal and the unit direction (N, 2) to walk
+        in: straight, or down the waypoint's flow field with navigation. Agents that
+        arrived get a new goal (a random point, or another waypoint) first."""
+        s, p = self.settings, self.position
+        nav = self.navigation
+        if nav is None:
+            to_goal = self.goal - p
+            dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+            arrived = dist < s.goal_radius
+            if np.any(arrived):
+                self.goal[arrived] = self.random_points(int(arrived.sum()))
+                self.goals_reached[arrived] += 1
+                to_goal = self.goal - p
+                dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
+            return dist, to_goal / np.maximum(dist, 1e-9)[:, None]
+        dist, way = nav.sample(p, self.waypoint)
+        arrived = dist < max(s.waypoint_radius, s.goal_radius)
+        if np.any(arrived):
+            k = len(nav.waypoints)
+            step = self.rng.integers(1, k, int(arrived.sum()))          # any other waypoint
+            self.waypoint[arrived] = (self.waypoint[arrived] + step) % k
+            self.goal = nav.waypoints[self.waypoint].copy()
+            self.goals_reached[arrived] += 1
+            dist, way = nav.sample(p, self.waypoint)
+        # Off the grid's known way (pushed into an obstacle's clearance): straight on.
+        lost = ~np.isfinite(dist) | (np.hypot(way[:, 0], way[:, 1]) < 0.5)
+        if np.any(lost):
+            to_goal = self.goal[lost] - p[lost]
+            d = np.hypot(to_goal[:, 0], to_goal[:, 1])
+            dist[lost] = d
+            way[lost] = to_goal / np.maximum(d, 1e-9)[:, None]
+        return dist, way
 
     def resolve_overlaps(self, tolerance: float = 0.02) -> int:
         """Push overlapping bodies apart (and back inside the bounds); returns the
@@ -222,9 +270,13 @@ class Crowd:
         self._tree = None
         if len(pairs) == 0:
             self._clamp()
+            self._leave_obstacles()
             return 0
         i0, j0 = pairs[:, 0], pairs[:, 1]
         rsum = self.radius[i0] + self.radius[j0] + tolerance
+        # Bodies near an obstacle (a pass moves a body less than 0.5 m) are kept out of it
+        # in every pass, so that the two constraints hold together.
+        near_obstacle = self._near_obstacles(0.5)
         first = 0
         for it in range(max(s.projection_iterations, 1)):
             x = self.position[j0] - self.position[i0]
@@ -251,7 +303,31 @@ class Crowd:
             self.position[:, 0] += cx * f
             self.position[:, 1] += cz * f
             self._clamp()
+            self._leave_obstacles(near_obstacle)
+        self._leave_obstacles(near_obstacle)
         return first
+
+    def _near_obstacles(self, margin: float) -> np.ndarray:
+        """Indices of the bodies within ``margin`` of a static obstacle."""
+        if self.navigation is None or not self.navigation.obstacles.count:
+            return np.zeros(0, np.int64)
+        sd, _ = self.navigation.obstacles.signed_distance(self.position)
+        return np.flatnonzero(sd < self.radius + margin)
+
+    def _leave_obstacles(self, which: np.ndarray | None = None) -> None:
+        """Move the bodies ``which`` (indices; default all) that overlap a static obstacle
+        onto its surface."""
+        if self.navigation is None or not self.navigation.obstacles.count:
+            return
+        idx = np.arange(self.count) if which is None else which
+        if not len(idx):
+            return
+        sd, nrm = self.navigation.obstacles.signed_distance(self.position[idx])
+        inside = sd < self.radius[idx]
+        if inside.any():
+            k = idx[inside]
+            self.position[k] += (self.radius[k] - sd[inside])[:, None] * nrm[inside]
+            self._clamp()
 
     def _clamp(self) -> None:
         b = self.settings.bounds

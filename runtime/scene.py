@@ -37,6 +37,7 @@ from .crowd import Crowd, SteeringSettings
 from .footplant import FootPlanter, FootPlantSettings, yaw_rotate
 from .gaze import GazeController, GazeRig
 from .locomotion import Locomotion, LocomotionSettings
+from .navigation import Navigation, NavigationError, SceneLayout, box_mesh, cylinder_mesh, spread_waypoints
 from .skinning import instance_matrices
 
 
@@ -187,6 +188,10 @@ class SceneSettings:
     walkable square (sized from the count). run_fraction: share of agents running.
     jump_rate: jumps per second per walking agent. change_rate: walk/run switches per
     second per agent. look_distance: characters look at the target within this range.
+    layout: static obstacles, waypoints and bounds (:class:`runtime.navigation.SceneLayout`,
+    e.g. from a scene file): the crowd walks from waypoint to waypoint around the
+    obstacles (flow fields on a ``nav_cell``-metre grid), which are drawn as boxes and
+    columns; None: an open square, random goals.
     """
 
     near_count: int = 200
@@ -204,6 +209,8 @@ class SceneSettings:
     footplant: FootPlantSettings = FootPlantSettings()
     steering: SteeringSettings | None = None
     target: MovingTarget | None = field(default_factory=MovingTarget)
+    layout: SceneLayout | None = None
+    nav_cell: float = 0.5
 
 
 class CrowdScene:
@@ -218,10 +225,26 @@ class CrowdScene:
         n = population.count
         rng = np.random.default_rng(seed)
         self.rng = rng
+        layout = settings.layout
         half = max(settings.min_half_size, 0.5 * math.sqrt(n / settings.density))
+        bounds = (-half, -half, half, half)
+        if layout is not None and layout.bounds is not None:
+            bounds = tuple(float(x) for x in layout.bounds)
+            half = max(abs(x) for x in bounds)
         self.half_size = half
-        steer = settings.steering or SteeringSettings(bounds=(-half, -half, half, half))
-        pos = rng.uniform(-half + 1, half - 1, (n, 2))
+        steer = settings.steering or SteeringSettings(bounds=bounds)
+        navigation = None
+        if layout is not None:
+            if steer.bounds is None:
+                raise SceneError("a scene layout needs bounded steering (SteeringSettings.bounds)")
+            clearance = settings.radius + 0.05
+            wps = layout.waypoints if layout.waypoints is not None else \
+                spread_waypoints(layout.obstacles, steer.bounds, 16, clearance, seed)
+            try:
+                navigation = Navigation(layout.obstacles, steer.bounds, wps, settings.nav_cell, clearance)
+            except NavigationError as exc:
+                raise SceneError(str(exc)) from None
+        pos = self._spawn(rng, n, steer.bounds or bounds, navigation, settings.radius)
         kinds = population.kinds
         kind_of = population.kind_of
         self.kind_of = kind_of
@@ -230,7 +253,9 @@ class CrowdScene:
         run = np.array([k.clips.speeds[1] for k in kinds])[kind_of]
         self._walk, self._run = walk, run
         self.factor = rng.uniform(0.8, 1.45, n)
-        self.crowd = Crowd(pos, settings.radius, self._desired(), settings=steer, seed=seed + 1)
+        self.crowd = Crowd(pos, settings.radius, self._desired(), settings=steer, seed=seed + 1,
+                           navigation=navigation)
+        self.navigation = navigation
         for _ in range(4):
             self.crowd.resolve_overlaps()
         self.loco = Locomotion([k.clips for k in kinds], kind_of, self.crowd.position,
@@ -248,6 +273,28 @@ class CrowdScene:
         self.draw_data: list = []
         self.target_position = None
         self._gpu = None
+
+    @staticmethod
+    def _spawn(rng, n: int, bounds, navigation, radius: float) -> np.ndarray:
+        """(n, 2) start positions: uniform inside the bounds (1 m in), none within a
+        body's clearance of an obstacle."""
+        b = np.asarray(bounds, np.float64)
+        m = np.minimum(1.0, 0.25 * (b[2:] - b[:2]))
+
+        def draw(k):
+            return np.stack([rng.uniform(b[0] + m[0], b[2] - m[0], k),
+                             rng.uniform(b[1] + m[1], b[3] - m[1], k)], 1)
+
+        pos = draw(n)
+        if navigation is None or not navigation.obstacles.count:
+            return pos
+        for _ in range(100):
+            sd, _ = navigation.obstacles.signed_distance(pos)
+            bad = np.flatnonzero(sd < radius + 0.1)
+            if not len(bad):
+                return pos
+            pos[bad] = draw(len(bad))
+        raise SceneError(f"the obstacles leave no room to place {n} characters")
 
     @property
     def count(self) -> int:
@@ -383,6 +430,11 @@ class CrowdScene:
         gpu["ground"] = renderer.add_mesh(self.ground.to_mesh(extent=self.half_size + 10)) \
             if self.ground is not None else None
         gpu["target"] = renderer.add_mesh(sphere_mesh(0.12))
+        gpu["obstacles"] = []
+        if self.navigation is not None and self.navigation.obstacles.count:
+            for mesh, model in zip((cylinder_mesh(), box_mesh()), self.navigation.obstacles.model_matrices()):
+                if len(model):
+                    gpu["obstacles"].append((renderer.add_mesh(mesh), model))
         self._gpu = gpu
 
     def render(self, renderer, camera: Camera, text: str | None = None) -> None:
@@ -395,6 +447,9 @@ class CrowdScene:
         if gpu["ground"] is not None:
             renderer.draw(gpu["ground"], np.eye(4, dtype=np.float32)[None], bones=eye1,
                           levels=np.zeros(1, np.int64))
+        for mesh, model in gpu["obstacles"]:
+            renderer.draw(mesh, model, bones=np.broadcast_to(eye1, (len(model), 1, 4, 4)),
+                          levels=np.zeros(len(model), np.int64))
         loco = self.loco
         for d in self.draw_data:
             mesh = gpu["meshes"][d["kind"]]
