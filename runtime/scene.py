@@ -434,8 +434,21 @@ class CrowdScene:
         if self.navigation is not None and self.navigation.obstacles.count:
             for mesh, model in zip((cylinder_mesh(), box_mesh()), self.navigation.obstacles.model_matrices()):
                 if len(model):
-                    gpu["obstacles"].append((renderer.add_mesh(mesh), model))
+                    gpu["obstacles"].append((renderer.add_mesh(mesh), self._on_ground(model)))
         self._gpu = gpu
+
+    def _on_ground(self, model: np.ndarray) -> np.ndarray:
+        """Obstacle model matrices (M, 4, 4) standing on the ground: each lowered or
+        raised to the lowest ground under its centre and footprint's corners."""
+        if self.ground is None:
+            return model
+        out = model.copy()
+        corners = np.array([[0, 0], [1, 1], [1, -1], [-1, 1], [-1, -1]], np.float64)
+        # The footprint's centre and corners: the unit primitive's (+-1, 0, +-1) placed.
+        local = np.stack([corners[:, 0], np.zeros(len(corners)), corners[:, 1]], 1)
+        world = np.einsum("mij,cj->mci", model[:, :3, :3].astype(np.float64), local) + model[:, None, :3, 3]
+        out[:, 1, 3] = self.ground.height(world[..., 0], world[..., 2]).min(axis=1)
+        return out
 
     def render(self, renderer, camera: Camera, text: str | None = None) -> None:
         """Draw the last update's frame (call :meth:`attach` first)."""

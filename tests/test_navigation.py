@@ -275,3 +275,20 @@ def test_a_recorded_crowd_shows_its_obstacles(tmp_path, monkeypatch, capsys):
                  "--scene", str(bad)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert any("bad.json: obstacle 0: circle [x, z, radius]" in line for line in err), err
+
+
+def test_obstacles_stand_on_a_sloping_ground():
+    from runtime import GLContext, Renderer
+    from runtime.population import Population, mannequin_avatar
+    from runtime.scene import CrowdScene, HeightField, SceneSettings
+
+    pop = Population.from_avatars([mannequin_avatar()], 10, seed=0)
+    ground = HeightField.plane(slope_x=0.1)
+    layout = parse_scene({"obstacles": [{"box": [3, 0, 2, 2]}, {"circle": [-4, 1, 0.5]}]})
+    scene = CrowdScene(pop, SceneSettings(layout=layout), ground=ground)
+    with GLContext(160, 120) as gl, Renderer(gl) as r:
+        scene.attach(r)
+        placed = [m for _, model in scene._gpu["obstacles"] for m in model]
+    # The box spans x 2..4, the column x -4.5..-3.5: each stands at the lowest ground
+    # under it, so no edge floats.
+    assert sorted(round(float(m[1, 3]), 6) for m in placed) == [-0.45, 0.2]
