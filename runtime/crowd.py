@@ -206,9 +206,12 @@ class Crowd:
             want[:, 1] += (sz * mag - xz * push).sum(axis=1)
         # static obstacles: pushed off within the personal space
         if self.navigation is not None and self.navigation.obstacles.count:
-            sd, nrm = self.navigation.obstacles.signed_distance(p)
-            pen = np.maximum(self.radius + s.personal_space - sd, 0.0)
-            want += s.separation_strength * pen[:, None] * nrm
+            reach = self.radius + s.personal_space
+            close = np.flatnonzero(self.navigation.near_obstacles(p, float(reach.max())))
+            if len(close):
+                sd, nrm = self.navigation.obstacles.signed_distance(p[close])
+                pen = np.maximum(reach[close] - sd, 0.0)
+                want[close] += s.separation_strength * pen[:, None] * nrm
         # soft walls
         if s.bounds is not None:
             b0 = np.array(s.bounds[:2])
@@ -270,7 +273,7 @@ class Crowd:
         self._tree = None
         if len(pairs) == 0:
             self._clamp()
-            self._leave_obstacles()
+            self._leave_obstacles(self._near_obstacles(0.0))
             return 0
         i0, j0 = pairs[:, 0], pairs[:, 1]
         rsum = self.radius[i0] + self.radius[j0] + tolerance
@@ -308,11 +311,12 @@ class Crowd:
         return first
 
     def _near_obstacles(self, margin: float) -> np.ndarray:
-        """Indices of the bodies within ``margin`` of a static obstacle."""
+        """Indices of the bodies that may be within ``margin`` of a static obstacle
+        (:meth:`runtime.navigation.Navigation.near_obstacles`)."""
         if self.navigation is None or not self.navigation.obstacles.count:
             return np.zeros(0, np.int64)
-        sd, _ = self.navigation.obstacles.signed_distance(self.position)
-        return np.flatnonzero(sd < self.radius + margin)
+        reach = float(self.radius.max()) + margin
+        return np.flatnonzero(self.navigation.near_obstacles(self.position, reach))
 
     def _leave_obstacles(self, which: np.ndarray | None = None) -> None:
         """Move the bodies ``which`` (indices; default all) that overlap a static obstacle

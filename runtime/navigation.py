@@ -257,6 +257,7 @@ class Navigation:
         gz = b[1] + cell * np.arange(nz)
         centres = np.stack(np.meshgrid(gx, gz), -1).reshape(-1, 2)       # row-major (z, x)
         sd, _ = obstacles.signed_distance(centres)
+        self.clearance_field = sd.reshape(nz, nx)          # signed distance at each cell centre
         free = (sd > clearance).reshape(nz, nx)
         self.free = free
         wd, _ = obstacles.signed_distance(wp)
@@ -333,6 +334,21 @@ class Navigation:
             best = np.where(take, slope, best)
             out[take] = (dx / length, dz / length)
         return out
+
+    def near_obstacles(self, points, within: float) -> np.ndarray:
+        """(N,) bool: the ground points that may lie within ``within`` metres of an
+        obstacle (every one that does, and some a little farther), from the signed
+        distance at the nearest cell centre (a distance changes by at most the 0.71 cell
+        to the centre; points outside the grid always count)."""
+        p = np.asarray(points, np.float64).reshape(-1, 2)
+        nz, nx = self.shape
+        fx = (p[:, 0] - self.bounds[0]) / self.cell
+        fz = (p[:, 1] - self.bounds[1]) / self.cell
+        i, k = np.rint(fx).astype(np.int64), np.rint(fz).astype(np.int64)
+        inside = (i >= 0) & (i < nx) & (k >= 0) & (k < nz)
+        near = np.ones(len(p), bool)
+        near[inside] = self.clearance_field[k[inside], i[inside]] - 0.71 * self.cell < within
+        return near
 
     def sample(self, points, waypoint) -> tuple[np.ndarray, np.ndarray]:
         """For ground points (N, 2) heading to waypoints (N,) (indices): the walking
