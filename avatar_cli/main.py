@@ -153,6 +153,42 @@ def cmd_library_timeline(args) -> int:
     return 0
 
 
+def cmd_library_compare(args) -> int:
+    from avatars.compare import compare_shapes
+
+    lib = _library(args)
+    captures = lib.captures(args.subject)
+    if args.before is None and args.after is None and len(captures) < 2:
+        raise ValueError(f"subject {args.subject!r} has {len(captures)} capture(s): comparing needs two")
+    after = lib.capture(args.subject, args.after) if args.after else captures[-1]
+    if args.before:
+        before = lib.capture(args.subject, args.before)
+    else:
+        at = [c.id for c in captures].index(after.id)
+        if at == 0:
+            raise ValueError(f"{args.subject}/{after.id} is the first capture: give --before")
+        before = captures[at - 1]
+    result = compare_shapes(lib.load(before), lib.load(after))
+    if args.json:
+        _print_json({"subject": args.subject, "before": before.id, "after": after.id} | result.to_json())
+    else:
+        print(f"{args.subject}: {after.id} against {before.id} (rigid fit on head, forearms, shins: "
+              f"{result.fit_rms_mm:.2f} mm rms); + where the later capture lies outside the earlier")
+        print(f"  {'region':<22} {'area':>6} {'mean':>9} {'5 %':>9} {'95 %':>9}")
+        for name, r in result.regions.items():
+            print(f"  {name:<22} {100 * r['area_share']:5.1f}% {r['mean_mm']:+7.1f} mm "
+                  f"{r['p05_mm']:+7.1f} mm {r['p95_mm']:+7.1f} mm")
+    if args.png:
+        from PIL import Image
+
+        from runtime.preview import render_comparison
+
+        Image.fromarray(render_comparison(result, limit=args.limit / 1000.0)).save(args.png)
+        print(f"wrote {args.png} (red: more, blue: less, saturated at {args.limit:g} mm)",
+              file=sys.stderr if args.json else sys.stdout)
+    return 0
+
+
 def cmd_library_add(args) -> int:
     from avatars.importing import import_gltf
 
@@ -807,6 +843,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="VRM 1.0 (default) or 0.x, for applications that read only the older version")
     with_texture(s)
     s.set_defaults(func=cmd_library_export)
+    s = with_lib(lsub.add_parser("compare", help="where a subject's body changed between two captures: "
+                                                 "signed distances per body region, and a picture"))
+    s.add_argument("subject")
+    s.add_argument("--before", help="the earlier capture's id (default the one before --after)")
+    s.add_argument("--after", help="the later capture's id (default the latest)")
+    s.add_argument("--png", help="write the later capture coloured by the change (front, back)")
+    s.add_argument("--limit", type=float, default=20.0, help="mm at which the colours saturate (default 20)")
+    s.set_defaults(func=cmd_library_compare)
     s = with_lib(lsub.add_parser("compress", help="store the captures added from now on compressed "
                                                   "(meshopt, lossless: about 0.4 of the size) or not"))
     s.add_argument("how", choices=("meshopt", "none"))

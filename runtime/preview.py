@@ -1,5 +1,6 @@
 """A still front view of one avatar in its rest pose (the library's ``preview.png``,
-``avatar rig --preview``), rendered headless with the same renderer as the crowd."""
+``avatar rig --preview``), rendered headless with the same renderer as the crowd, and
+the picture of a shape comparison (``avatar library compare --png``)."""
 
 from __future__ import annotations
 
@@ -73,3 +74,27 @@ def write_preview(avatar: Avatar, path, size=(384, 512)) -> Path:
     path = Path(path)
     Image.fromarray(render_preview(avatar, size)).save(path)
     return path
+
+
+def render_comparison(comparison, size=(480, 480), limit: float = 0.02) -> np.ndarray:
+    """(H, 2 W + legend, 3) uint8: the later capture of an
+    :class:`avatars.compare.ShapeComparison` from the front and from the back, coloured
+    by its signed distance from the earlier one (:func:`avatars.compare.heat_colors`:
+    red where it grew, blue where it shrank, saturated at ``limit`` metres), and a
+    colour bar from -limit to +limit."""
+    from dataclasses import replace
+
+    from avatars.compare import heat_colors
+    from avatars.mesh import MaterialMaps
+
+    after = comparison.after
+    untextured = replace(after.mesh, colors=heat_colors(comparison.distance, limit), uv=None, texture=None,
+                         base_color=(1.0, 1.0, 1.0, 1.0), maps=MaterialMaps(), alpha_cutoff=None)
+    heat = replace(after, mesh=untextured)
+    front = render_preview(heat, size, yaw=0.0)
+    back = render_preview(heat, size, yaw=math.pi)
+    h = front.shape[0]
+    bar = np.zeros((h, 40, 3), np.uint8) + 255
+    ramp = np.linspace(limit, -limit, h - 40)
+    bar[20:h - 20, 12:28] = heat_colors(ramp, limit)[:, None, :3]
+    return np.concatenate([front, back, bar], axis=1)

@@ -1,0 +1,238 @@
+"""Where a body changed between two captures: the signed distance of one capture's
+surface from the other's, per vertex and per body region, in millimetres.
+
+Two captures of a person never stand alike: the arms hang a little differently, the
+person stands a step further left. :func:`compare_shapes` therefore
+
+1. puts both in the same pose, the VRM T-pose, each by its own rig
+   (:func:`avatars.vrm.vrm_tpose`: arms out, feet flat, hips over the origin, lowest
+   point on the floor), the second first turned about the vertical so that its hips'
+   left-right axis (between the upper legs' joints) lies along the first's;
+2. aligns the second onto the first by a rigid point-to-plane ICP over the parts a
+   change in weight barely moves (head and neck, forearms and hands, shins and feet),
+   so that a waist that grew is measured as grown rather than averaged away by the fit
+   (the worst tenth of the pairs is left out of each step: a hand or a foot set
+   differently);
+3. measures, for each vertex of the second, its signed distance from the first's
+   surface: to the closest point on its triangles (Open3D's ``RaycastingScene``),
+   positive where the second lies outside the first (it grew there), negative where it
+   lies inside (by the closest triangle's normal).
+
+Per region (head, torso, upper arms, forearms and hands, thighs, lower legs and feet;
+each vertex by the joint that weighs most on it) the report gives the area-weighted
+mean and the 5th and 95th percentiles. :func:`heat_colors` turns the distances into
+vertex colours (blue: less, white: the same, red: more), which
+``runtime.preview.render_comparison`` draws.
+
+Written here rather than taken from a library: the T-pose, the region split and the
+choice of fitting regions are this project's; the fit's nearest-neighbour queries are
+scipy's :class:`~scipy.spatial.cKDTree`, the closest points Open3D's.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .avatar import Avatar
+from .measurements import humanoid_joints
+
+#: Body regions by the VRM bones whose joints weigh most on a vertex.
+REGIONS: dict[str, tuple[str, ...]] = {
+    "head": ("head", "neck", "jaw", "leftEye", "rightEye"),
+    "torso": ("hips", "spine", "chest", "upperChest", "leftShoulder", "rightShoulder"),
+    "upper arms": ("leftUpperArm", "rightUpperArm"),
+    "forearms and hands": ("leftLowerArm", "rightLowerArm", "leftHand", "rightHand"),
+    "thighs": ("leftUpperLeg", "rightUpperLeg"),
+    "lower legs and feet": ("leftLowerLeg", "rightLowerLeg", "leftFoot", "rightFoot", "leftToes",
+                            "rightToes"),
+}
+#: The regions the rigid fit uses: those a change of weight barely moves.
+FIT_REGIONS = ("head", "forearms and hands", "lower legs and feet")
+
+
+class CompareError(ValueError):
+    """Two avatars cannot be compared (not humanoid, no surface)."""
+
+
+@dataclass(frozen=True, eq=False)
+class ShapeComparison:
+    """The result of :func:`compare_shapes`.
+
+    distance: (V,) metres, signed, of each vertex of ``after`` from ``before``'s surface.
+    region: (V,) region name of each vertex of ``after``.
+    regions: {region: {"area_share", "mean_mm", "p05_mm", "p95_mm"}}, area-weighted.
+    fit_rms_mm: the rigid fit's residual (root mean square over the fitting regions).
+    before, after: both avatars in the T-pose, ``after`` aligned onto ``before``.
+    """
+
+    distance: np.ndarray
+    region: np.ndarray
+    regions: dict
+    fit_rms_mm: float
+    before: Avatar
+    after: Avatar
+
+    def to_json(self) -> dict:
+        return {"regions": self.regions, "fit_rms_mm": self.fit_rms_mm,
+                "mean_mm": float(np.average(self.distance, weights=_vertex_areas(self.after)) * 1000)}
+
+
+def _vertex_areas(avatar: Avatar) -> np.ndarray:
+    v = avatar.mesh.vertices.astype(np.float64)
+    f = avatar.mesh.faces.astype(np.int64)
+    area = 0.5 * np.linalg.norm(np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]]), axis=1)
+    out = np.zeros(len(v))
+    np.add.at(out, f.ravel(), np.repeat(area / 3.0, 3))
+    return out
+
+
+def vertex_regions(avatar: Avatar) -> np.ndarray:
+    """(V,) region name (:data:`REGIONS`) of each vertex, by its heaviest joint; joints
+    that are no VRM bone (fingers, twist bones) count for their nearest mapped ancestor."""
+    bones = humanoid_joints(avatar)
+    if bones is None:
+        raise CompareError("the avatar's skeleton is not humanoid: its regions are unknown")
+    skel = avatar.skeleton
+    region_of_joint = np.full(skel.joint_count, "", dtype=object)
+    for region, names in REGIONS.items():
+        for name in names:
+            if name in bones:
+                region_of_joint[bones[name]] = region
+    for j in range(skel.joint_count):                  # parents come first
+        if not region_of_joint[j] and skel.parents[j] >= 0:
+            region_of_joint[j] = region_of_joint[skel.parents[j]]
+    region_of_joint[region_of_joint == ""] = "torso"
+    mesh = avatar.mesh
+    heaviest = mesh.joints[np.arange(mesh.vertex_count), np.argmax(mesh.weights, axis=1)].astype(np.int64)
+    return region_of_joint[heaviest]
+
+
+def _signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Signed distance (N,) metres of points from a triangle mesh: to the closest point
+    on it, negative on the inner side of the closest triangle."""
+    try:
+        import open3d as o3d
+    except ImportError:                                 # pragma: no cover - a dependency
+        raise CompareError("comparing shapes needs open3d (pip install open3d-cpu)") from None
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices.astype(np.float32)),
+                        o3d.core.Tensor(faces.astype(np.uint32)))
+    ans = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
+    closest = ans["points"].numpy().astype(np.float64)
+    tri = vertices[faces[ans["primitive_ids"].numpy().astype(np.int64)]]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    off = points - closest
+    return np.linalg.norm(off, axis=1) * np.where(np.einsum("ij,ij->i", off, normal) < 0, -1.0, 1.0)
+
+
+def _fit(moving: np.ndarray, target_tree: cKDTree, target_v: np.ndarray, target_n: np.ndarray,
+         iterations: int, trim: float) -> tuple[np.ndarray, float]:
+    """Rigid 4x4 transform taking ``moving`` (N, 3) onto the target surface (point-to-plane
+    ICP, linearised rotation, the worst ``trim`` of the pairs left out of each step) and
+    the final RMS residual, metres."""
+    m = np.eye(4)
+    p = moving.copy()
+    rms = np.inf
+    for _ in range(iterations):
+        _, j = target_tree.query(p, workers=-1)
+        q, n = target_v[j], target_n[j]
+        r = np.einsum("ij,ij->i", p - q, n)
+        keep = np.abs(r) <= np.quantile(np.abs(r), 1.0 - trim)
+        a = np.concatenate([np.cross(p[keep], n[keep]), n[keep]], axis=1)      # (K, 6)
+        x, *_ = np.linalg.lstsq(a, -r[keep], rcond=None)
+        w, t = x[:3], x[3:]
+        angle = float(np.linalg.norm(w))
+        k = w / angle if angle > 1e-12 else np.zeros(3)
+        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        rot = np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx   # Rodrigues
+        step = np.eye(4)
+        step[:3, :3], step[:3, 3] = rot, t
+        m = step @ m
+        p = p @ rot.T + t
+        rms = float(np.sqrt(np.mean(r[keep] ** 2)))
+        if angle < 1e-7 and np.linalg.norm(t) < 1e-7:
+            break
+    return m, rms
+
+
+def _heading(avatar: Avatar) -> float:
+    """Radians about +Y of the hips' left-right axis (from the right upper leg's joint to
+    the left's) from +X."""
+    bones = humanoid_joints(avatar)
+    if bones is None or "leftUpperLeg" not in bones or "rightUpperLeg" not in bones:
+        raise CompareError("the avatar's skeleton is not humanoid (no upper legs): cannot compare")
+    p = avatar.skeleton.rest_positions
+    d = p[bones["leftUpperLeg"]] - p[bones["rightUpperLeg"]]
+    return float(np.arctan2(-d[2], d[0]))
+
+
+def _turned(avatar: Avatar, angle: float) -> Avatar:
+    """``avatar`` turned ``angle`` radians about the vertical through its hips' joint
+    (mesh, skeleton and bind together)."""
+    if abs(angle) < 1e-9:
+        return avatar
+    from motions import Skeleton
+
+    c, s = np.cos(angle), np.sin(angle)
+    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    pivot = avatar.skeleton.rest_positions[0].astype(np.float64) * [1.0, 0.0, 1.0]
+    skel = avatar.skeleton
+    positions = (skel.rest_positions - pivot) @ rot.T + pivot
+    new_skel = Skeleton.from_positions(skel.names, skel.parents, positions)
+    v = (avatar.mesh.vertices.astype(np.float64) - pivot) @ rot.T + pivot
+    mesh = replace(avatar.mesh, vertices=v.astype(np.float32), normals=None,
+                   inverse_bind=np.linalg.inv(new_skel.rest_global).astype(np.float32))
+    return Avatar(mesh, new_skel, dict(avatar.meta))
+
+
+def compare_shapes(before: Avatar, after: Avatar, iterations: int = 30, trim: float = 0.1) -> ShapeComparison:
+    """Where ``after``'s surface lies relative to ``before``'s (see the module doc)."""
+    from .vrm import VrmError, vrm_tpose
+
+    # Turn the second to the first's heading first: the T-pose lays arms along X and
+    # feet along Z, so a turned body would be re-posed differently.
+    b0 = _turned(after, _heading(before) - _heading(after))
+    try:
+        a = vrm_tpose(before)[0]
+        b = vrm_tpose(b0)[0]
+    except (VrmError, ValueError) as exc:
+        raise CompareError(f"cannot put both captures in the T-pose: {exc}") from None
+    va, vb = a.mesh.vertices.astype(np.float64), b.mesh.vertices.astype(np.float64)
+    na = a.mesh.vertex_normals.astype(np.float64)
+    tree = cKDTree(va)
+    region = vertex_regions(b)
+    fit = np.isin(region, FIT_REGIONS)
+    if fit.sum() < 100:
+        raise CompareError(f"only {int(fit.sum())} vertices in the fitting regions "
+                           f"({', '.join(FIT_REGIONS)})")
+    m, rms = _fit(vb[fit], tree, va, na, iterations, trim)
+    vb = vb @ m[:3, :3].T + m[:3, 3]
+    normals = b.mesh.vertex_normals.astype(np.float64) @ m[:3, :3].T
+    b = replace(b, mesh=replace(b.mesh, vertices=vb.astype(np.float32), normals=normals.astype(np.float32)))
+    d = _signed_distance(vb, va, a.mesh.faces.astype(np.int64))
+    area = _vertex_areas(b)
+    regions = {}
+    for name in REGIONS:
+        k = region == name
+        if not k.any() or area[k].sum() <= 0:
+            continue
+        order = np.argsort(d[k])
+        cum = np.cumsum(area[k][order]) / area[k].sum()
+        p05, p95 = (float(d[k][order][min(np.searchsorted(cum, q), k.sum() - 1)]) for q in (0.05, 0.95))
+        regions[name] = {"area_share": float(area[k].sum() / area.sum()),
+                         "mean_mm": float(np.average(d[k], weights=area[k]) * 1000),
+                         "p05_mm": p05 * 1000, "p95_mm": p95 * 1000}
+    return ShapeComparison(d, region, regions, rms * 1000, a, b)
+
+
+def heat_colors(distance, limit: float = 0.02) -> np.ndarray:
+    """(V, 4) uint8 sRGBA vertex colours of signed distances (metres): white at 0, red
+    towards +``limit`` (and beyond), blue towards -``limit``."""
+    t = np.clip(np.asarray(distance, np.float64) / limit, -1.0, 1.0)
+    white = np.array([245.0, 245.0, 245.0])
+    red, blue = np.array([200.0, 30.0, 30.0]), np.array([30.0, 70.0, 200.0])
+    c = np.where(t[:, None] >= 0, white + t[:, None] * (red - white), white - t[:, None] * (blue - white))
+    return np.concatenate([np.rint(c), np.full((len(t), 1), 255.0)], 1).astype(np.uint8)
