@@ -147,10 +147,36 @@ def cmd_library_timeline(args) -> int:
     if args.plot:
         print(f"wrote plot {write_plot(report, args.plot)}", file=out)
     if args.html:
-        print(f"wrote page {write_html(report, args.html)}", file=out)
+        changes = _change_pictures(_library(args), report) if args.changes else None
+        print(f"wrote page {write_html(report, args.html, changes=changes)}", file=out)
     if args.csv:
         print(f"wrote table {write_csv(report, args.csv)}", file=out)
     return 0
+
+
+def _change_pictures(lib, report) -> dict:
+    """{(earlier, later capture id): PNG bytes} of each readable capture against the one
+    before (``library timeline --html --changes``)."""
+    import io
+
+    from PIL import Image
+
+    from avatars.compare import CompareError, compare_shapes
+    from runtime.preview import render_comparison
+
+    rows = [r for r in report.rows if not r.error]
+    out = {}
+    for before, after in zip(rows, rows[1:]):
+        try:
+            result = compare_shapes(lib.load((report.subject_id, before.capture)),
+                                    lib.load((report.subject_id, after.capture)))
+        except CompareError as exc:
+            print(f"{after.capture} against {before.capture}: not compared ({exc})", file=sys.stderr)
+            continue
+        buf = io.BytesIO()
+        Image.fromarray(render_comparison(result, size=(320, 400))).save(buf, format="PNG")
+        out[(before.capture, after.capture)] = buf.getvalue()
+    return out
 
 
 def cmd_library_compare(args) -> int:
@@ -823,6 +849,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "plot and table")
     s.add_argument("--csv", metavar="OUT.csv", help="write one row per capture: every figure in SI "
                    "units, then its change, for a spreadsheet")
+    s.add_argument("--changes", action="store_true", help="with --html: a picture per capture of where "
+                   "the body changed since the one before (as library compare --png)")
     s.add_argument("--trends", action="store_true", help="with --json: an object of the captures "
                    "and each measurement's trend (rate, 95%% interval, scatter)")
     s.set_defaults(func=cmd_library_timeline)

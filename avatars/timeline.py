@@ -502,7 +502,7 @@ def _data_uri(png: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
 
 
-def html_page(report: TimelineReport, plot: bool = True) -> str:
+def html_page(report: TimelineReport, plot: bool = True, changes=None) -> str:
     """The timeline as one self-contained HTML page (see :func:`write_html`)."""
     e = html.escape
     parts = ["<!doctype html>", '<html lang="en"><head><meta charset="utf-8">',
@@ -529,6 +529,18 @@ def html_page(report: TimelineReport, plot: bool = True) -> str:
             body = f'<div class="missing">{e(why)}</div>'
         parts.append(f'<figure title="{e(r.capture)}">{body}<figcaption>{caption}</figcaption></figure>')
     parts.append("</div>")
+    # -- where the body changed
+    if changes:
+        parts.append('<h2>Where the body changed</h2><p class="note">Each capture against the one before, '
+                     'from the front and the back: red where it grew, blue where it shrank '
+                     '(<code>avatar library compare</code>).</p><div class="previews">')
+        when = {r.capture: _when(r.captured_at) for r in report.rows}
+        for (before, after), png in changes.items():
+            caption = f"{e(when.get(after, after))} against {e(when.get(before, before))}"
+            parts.append(f'<figure title="{e(after)} against {e(before)}"><img class="plot" '
+                         f'src="{_data_uri(png)}" alt="change from {e(before)} to {e(after)}">'
+                         f"<figcaption>{caption}</figcaption></figure>")
+        parts.append("</div>")
     # -- plot
     if plot and report.rows:
         parts.append(f'<h2>Plot</h2><img class="plot" src="{_data_uri(plot_png(report))}" '
@@ -599,13 +611,15 @@ def html_page(report: TimelineReport, plot: bool = True) -> str:
     return "\n".join(parts) + "\n"
 
 
-def write_html(report: TimelineReport, path, plot: bool = True) -> Path:
+def write_html(report: TimelineReport, path, plot: bool = True, changes=None) -> Path:
     """Write one self-contained HTML page to ``path``: the preview images side by side
     per capture date, the plot, and a table of the values with their changes since the
     previous capture (up / down coloured); images are embedded as base64 data URIs, so
-    the page can be mailed or moved on its own. Returns the path."""
+    the page can be mailed or moved on its own. ``changes``: {(earlier capture id, later
+    capture id): PNG bytes} pictures of where the body changed, shown in order. Returns
+    the path."""
     path = Path(path)
-    write_bytes(path, html_page(report, plot=plot).encode("utf-8"))
+    write_bytes(path, html_page(report, plot=plot, changes=changes).encode("utf-8"))
     return path
 
 

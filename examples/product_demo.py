@@ -3,9 +3,11 @@
 Three virtual people of the cast (``capture.people``: a woman, a heavy-set man, a
 child; different builds, skin and clothes) are captured on three dates a month apart by
 the simulated Kinect v1, each session built into one library (reconstruct, rig,
-retarget, preview), each person's timeline written (table, plot, HTML page), and then a
-crowd of everyone captured walks, runs and jumps, looking at a moving target: recorded
-headless to an MP4, and shown in a window as well when a display exists.
+retarget, preview), each person's timeline written (table, plot, HTML page) with a
+picture of where the body changed since the visit before, and then a crowd of everyone
+captured walks, runs and jumps, looking at a moving target: recorded headless to an MP4,
+and shown in a window as well when a display exists; then, shorter, the same crowd
+crossing a plaza of walls and columns (``examples/plaza.json``) by its gaps.
 
 Every step is an ``avatar`` command, printed before it runs, so this is also a worked
 example of the command line. Needs no sensor and no ../shared data.
@@ -82,13 +84,17 @@ def main() -> int:
     run("library", "list", "--library", library)
     for person in PEOPLE:
         run("library", "timeline", person, "--library", library, "--plot", out / f"timeline-{person}.png",
-            "--html", out / f"timeline-{person}.html")
+            "--html", out / f"timeline-{person}.html", "--changes")
+        run("library", "compare", person, "--library", library, "--png", out / f"change-{person}.png")
 
     print("\n== the crowd: everyone captured, every date, walking, running, jumping, looking at "
           "the moving target")
     t1 = time.perf_counter()
     run("crowd", "--library", library, "--count", args.count, "--captures", "all",
         "--record", out / "crowd.mp4", "--frames", args.crowd_frames, "--size", "960x540")
+    run("crowd", "--library", library, "--count", min(args.count, 150), "--captures", "all",
+        "--scene", Path(__file__).with_name("plaza.json"), "--record", out / "crowd-plaza.mp4",
+        "--frames", 120, "--size", "960x540")
     t_crowd = time.perf_counter() - t1
     if has_display() and not args.no_window:
         run("crowd", "--library", library, "--count", args.count, "--captures", "all", "--window",
@@ -99,8 +105,9 @@ def main() -> int:
     print(f"library:    {library}")
     print(f"sessions:   {out / 'sessions'}")
     for person in PEOPLE:
-        print(f"timeline:   {out / f'timeline-{person}.html'} (plot {out / f'timeline-{person}.png'})")
-    print(f"crowd:      {out / 'crowd.mp4'}")
+        print(f"timeline:   {out / f'timeline-{person}.html'} (plot {out / f'timeline-{person}.png'}, "
+              f"change {out / f'change-{person}.png'})")
+    print(f"crowd:      {out / 'crowd.mp4'}, among obstacles {out / 'crowd-plaza.mp4'}")
     if not has_display():
         print("window:     no display here; run 'avatar crowd --library "
               f"{library} --window' on a machine with one")

@@ -114,3 +114,29 @@ def test_cli_compares_the_two_latest_captures(tmp_path, capsys):
     assert main(["library", "compare", "ada", "--library", str(tmp_path / "lib"),
                  "--after", "2026-01-01T090000Z"]) == 2
     assert "first capture" in capsys.readouterr().err
+
+
+def test_timeline_page_shows_where_the_body_changed(tmp_path, capsys):
+    import base64
+    import re
+
+    from avatar_cli.main import main
+    from avatars.library import Library
+
+    lib = Library.open(tmp_path / "lib", create=True)
+    lib.add_subject("ada")
+    person = CAST["ada"]
+    dates = ("2026-01-01T09:00:00+00:00", "2026-02-01T09:00:00+00:00", "2026-03-01T09:00:00+00:00")
+    for visit, date in enumerate(dates):
+        lib.add_capture("ada", person.subject(visit, MeshingSettings(voxel=0.02)).to_avatar(), date)
+    page = tmp_path / "ada.html"
+    assert main(["library", "timeline", "ada", "--library", str(tmp_path / "lib"), "--html", str(page),
+                 "--changes"]) == 0
+    text = page.read_text()
+    assert "Where the body changed" in text
+    figures = re.findall(r'<figure title="([^"]+) against ([^"]+)"><img class="plot" '
+                         r'src="data:image/png;base64,([^"]+)"', text)
+    assert [(a, b) for a, b, _ in figures] == [("2026-02-01T090000Z", "2026-01-01T090000Z"),
+                                               ("2026-03-01T090000Z", "2026-02-01T090000Z")]
+    assert all(base64.b64decode(png)[:8] == b"\x89PNG\r\n\x1a\n" for _, _, png in figures)
+    capsys.readouterr()
