@@ -81,7 +81,7 @@ def render_comparison(comparison, size=(480, 480), limit: float = 0.02) -> np.nd
     :class:`avatars.compare.ShapeComparison` from the front and from the back, coloured
     by its signed distance from the earlier one (:func:`avatars.compare.heat_colors`:
     red where it grew, blue where it shrank, saturated at ``limit`` metres), and a
-    colour bar from -limit to +limit."""
+    labelled colour bar from -limit to +limit."""
     from dataclasses import replace
 
     from avatars.compare import heat_colors
@@ -93,8 +93,15 @@ def render_comparison(comparison, size=(480, 480), limit: float = 0.02) -> np.nd
     heat = replace(after, mesh=untextured)
     front = render_preview(heat, size, yaw=0.0)
     back = render_preview(heat, size, yaw=math.pi)
+    from PIL import Image, ImageDraw
+
     h = front.shape[0]
-    bar = np.zeros((h, 40, 3), np.uint8) + 255
+    bar = np.zeros((h, 76, 3), np.uint8) + 255
     ramp = np.linspace(limit, -limit, h - 40)
-    bar[20:h - 20, 12:28] = heat_colors(ramp, limit)[:, None, :3]
-    return np.concatenate([front, back, bar], axis=1)
+    bar[20:h - 20, 8:24] = heat_colors(ramp, limit)[:, None, :3]
+    img = Image.fromarray(bar)
+    draw = ImageDraw.Draw(img)
+    mm = limit * 1000
+    for label, y in ((f"+{mm:g} mm", 20), ("0", h // 2), (f"-{mm:g} mm", h - 20)):
+        draw.text((28, y - 6), label, fill=(40, 40, 40))
+    return np.concatenate([front, back, np.asarray(img)], axis=1)
