@@ -114,6 +114,8 @@ class Crowd:
         self.wander = self.rng.uniform(-np.pi, np.pi, n)
         self.velocity = np.zeros((n, 2))
         self.goals_reached = np.zeros(n, np.int64)
+        #: seconds each agent still stands at its waypoint (navigation's dwell)
+        self.dwell_left = np.zeros(n)
         self.heading = np.zeros(n)
         #: neighbour search: "numba" (compiled grid) or "kdtree" (scipy)
         self.backend = "numba"
@@ -166,14 +168,15 @@ class Crowd:
             self.velocity = np.asarray(velocity, np.float64)
         p, v = self.position, self.velocity
         # goal seeking (new goals for agents that arrived)
-        dist, way = self._way_to_goals()
+        dist, way = self._way_to_goals(dt)
         speed = self.desired_speed * np.minimum(1.0, dist / s.arrive_distance)
         want = way * speed[:, None]
         # wandering
         self.wander += self.rng.normal(0.0, s.wander_rate * np.sqrt(max(dt, 1e-9)), n)
         self.wander = np.clip(self.wander, -1.2, 1.2)
         wa = self.heading + self.wander
-        want += s.wander_strength * self.desired_speed[:, None] * np.stack([np.sin(wa), np.cos(wa)], 1)
+        roam = s.wander_strength * self.desired_speed * (self.dwell_left <= 0)     # not while standing
+        want += roam[:, None] * np.stack([np.sin(wa), np.cos(wa)], 1)
         # predictive avoidance and separation with the nearest neighbours (component
         # arrays: reductions over a length-2 axis are slow in numpy)
         if n > 1:
@@ -222,10 +225,19 @@ class Crowd:
         norm = np.hypot(want[:, 0], want[:, 1])
         return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
 
-    def _way_to_goals(self) -> tuple[np.ndarray, np.ndarray]:
+    def _next_waypoint(self, which: np.ndarray, k: int) -> None:
+        """Send the agents ``which`` (bool) on to another waypoint, drawn at random."""
+        if np.any(which):
+            step = self.rng.integers(1, k, int(which.sum()))            # any other waypoint
+            self.waypoint[which] = (self.waypoint[which] + step) % k
+            self.goal = self.navigation.waypoints[self.waypoint].copy()
+
+    def _way_to_goals(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Distance (N,) left to each agent's goal and the unit direction (N, 2) to walk
         in: straight, or down the waypoint's flow field with navigation. Agents that
-        arrived get a new goal (a random point, or another waypoint) first."""
+        arrived get a new goal (a random point, or another waypoint) first; with
+        navigation an agent may first stand at the waypoint for its dwell (distance and
+        direction 0 meanwhile)."""
         s, p = self.settings, self.position
         nav = self.navigation
         if nav is None:
@@ -238,17 +250,27 @@ class Crowd:
                 to_goal = self.goal - p
                 dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
             return dist, to_goal / np.maximum(dist, 1e-9)[:, None]
+        k = len(nav.waypoints)
+        # Agents standing at a waypoint (its dwell) count down, then walk on.
+        standing = self.dwell_left > 0
+        if np.any(standing):
+            self.dwell_left[standing] -= dt
+            done = standing & (self.dwell_left <= 0)
+            self._next_waypoint(done, k)
         dist, way = nav.sample(p, self.waypoint)
-        arrived = dist < max(s.waypoint_radius, s.goal_radius)
+        arrived = (dist < max(s.waypoint_radius, s.goal_radius)) & (self.dwell_left <= 0)
         if np.any(arrived):
-            k = len(nav.waypoints)
-            step = self.rng.integers(1, k, int(arrived.sum()))          # any other waypoint
-            self.waypoint[arrived] = (self.waypoint[arrived] + step) % k
-            self.goal = nav.waypoints[self.waypoint].copy()
             self.goals_reached[arrived] += 1
+            lo, hi = nav.dwell[self.waypoint[arrived]].T
+            stay = self.rng.uniform(lo, hi)
+            self.dwell_left[arrived] = stay
+            self._next_waypoint(arrived & (self.dwell_left <= 0), k)
             dist, way = nav.sample(p, self.waypoint)
+        standing = self.dwell_left > 0
+        if np.any(standing):
+            dist[standing], way[standing] = 0.0, 0.0
         # Off the grid's known way (pushed into an obstacle's clearance): straight on.
-        lost = ~np.isfinite(dist) | (np.hypot(way[:, 0], way[:, 1]) < 0.5)
+        lost = (~np.isfinite(dist) | (np.hypot(way[:, 0], way[:, 1]) < 0.5)) & ~standing
         if np.any(lost):
             to_goal = self.goal[lost] - p[lost]
             d = np.hypot(to_goal[:, 0], to_goal[:, 1])

@@ -28,10 +28,11 @@ A scene file (:func:`read_scene`) is JSON::
     {"bounds": [xmin, zmin, xmax, zmax],
      "obstacles": [{"circle": [x, z, radius], "height": 2.0},
                    {"box": [x, z, size_x, size_z], "yaw": 30, "height": 3.0}],
-     "waypoints": [[x, z], ...]}
+     "waypoints": [[x, z], {"at": [x, z], "dwell": [2, 8]}, ...]}
 
-with metres and degrees; every key is optional (no waypoints: 16 spread over the free
-area).
+with metres, degrees and seconds; every key is optional (no waypoints: 16 spread over
+the free area). A waypoint's ``dwell`` (seconds, or [min, max]) is how long an agent
+arriving there stands (in the idle clip) before walking on to the next.
 """
 
 from __future__ import annotations
@@ -235,9 +236,11 @@ _MOVES = _grid_moves()
 class Navigation:
     """Flow fields to ``waypoints`` (K, 2) around ``obstacles`` inside ``bounds`` (xmin,
     zmin, xmax, zmax) on a ``cell``-metre grid whose cells within ``clearance`` of an
-    obstacle are blocked (see the module doc)."""
+    obstacle are blocked (see the module doc). ``dwell``: (K, 2) [min, max] seconds an
+    agent stands at each waypoint before walking on (None: none)."""
 
-    def __init__(self, obstacles: Obstacles, bounds, waypoints, cell: float = 0.5, clearance: float = 0.35):
+    def __init__(self, obstacles: Obstacles, bounds, waypoints, cell: float = 0.5, clearance: float = 0.35,
+                 dwell=None):
         from scipy.sparse import coo_matrix
         from scipy.sparse.csgraph import dijkstra
 
@@ -270,6 +273,12 @@ class Navigation:
             raise NavigationError(f"waypoint {int(np.flatnonzero(outside)[0])} lies outside the bounds "
                                   f"{b.tolist()}")
         self.waypoints = wp
+        d = np.zeros((len(wp), 2)) if dwell is None else np.asarray(dwell, np.float64).reshape(-1, 2)
+        ok = d.shape == (len(wp), 2) and np.all(np.isfinite(d)) and np.all(d >= 0)
+        if not ok or np.any(d[:, 0] > d[:, 1]):
+            raise NavigationError(f"dwell: expected ({len(wp)}, 2) [min, max] seconds with 0 <= min <= max")
+        #: (K, 2) seconds an agent arriving at each waypoint stands there (uniform in [min, max])
+        self.dwell = d
         # The 16-connected grid graph over the free cells, edges weighted by length.
         flat = free.ravel()
         idx = np.arange(nz * nx).reshape(nz, nx)
@@ -418,12 +427,14 @@ def spread_waypoints(obstacles: Obstacles, bounds, count: int = 16, clearance: f
 
 @dataclass(frozen=True)
 class SceneLayout:
-    """What a scene file holds: obstacles, waypoints (None: spread automatically) and
-    the walkable bounds (None: sized from the crowd)."""
+    """What a scene file holds: obstacles, waypoints (None: spread automatically), their
+    dwell times ((K, 2) [min, max] seconds, or None) and the walkable bounds (None: sized
+    from the crowd)."""
 
     obstacles: Obstacles
     waypoints: np.ndarray | None = None
     bounds: tuple | None = None
+    dwell: np.ndarray | None = None
 
 
 def _numbers(value, count: int, what: str) -> list[float]:
@@ -472,16 +483,33 @@ def parse_scene(data: dict, source: str = "scene") -> SceneLayout:
         obs = Obstacles(circles, boxes)
     except NavigationError as exc:
         raise NavigationError(f"{source}: {exc}") from None
-    waypoints = None
+    waypoints, dwell = None, None
     if data.get("waypoints") is not None:
         wp = data["waypoints"]
         if not isinstance(wp, list):
-            raise NavigationError(f"{source}: waypoints must be a list of [x, z]")
-        waypoints = np.array([_numbers(w, 2, f"{source}: waypoint {i}") for i, w in enumerate(wp)])
-        waypoints = waypoints.reshape(-1, 2)
+            raise NavigationError(f"{source}: waypoints must be a list of [x, z] or "
+                                  f"{{\"at\": [x, z], \"dwell\": seconds}}")
+        points, stays = [], []
+        for i, w in enumerate(wp):
+            what = f"{source}: waypoint {i}"
+            stay = [0.0, 0.0]
+            if isinstance(w, dict):
+                extra = set(w) - {"at", "dwell"}
+                if extra or "at" not in w:
+                    raise NavigationError(f"{what}: expected {{\"at\": [x, z], \"dwell\": "
+                                          f"seconds or [min, max]}}")
+                d = w.get("dwell", 0.0)
+                stay = _numbers(d if isinstance(d, list) else [d, d], 2, f"{what}: dwell")
+                if stay[0] < 0 or stay[0] > stay[1]:
+                    raise NavigationError(f"{what}: dwell {d!r}: expected 0 <= min <= max seconds")
+                w = w["at"]
+            points.append(_numbers(w, 2, what))
+            stays.append(stay)
+        waypoints = np.array(points).reshape(-1, 2)
         if len(waypoints) < 2:
             raise NavigationError(f"{source}: need at least 2 waypoints, got {len(waypoints)}")
-    return SceneLayout(obs, waypoints, bounds)
+        dwell = np.array(stays) if np.any(np.array(stays) > 0) else None
+    return SceneLayout(obs, waypoints, bounds, dwell)
 
 
 def read_scene(path) -> SceneLayout:

@@ -241,7 +241,8 @@ class CrowdScene:
             wps = layout.waypoints if layout.waypoints is not None else \
                 spread_waypoints(layout.obstacles, steer.bounds, 16, clearance, seed)
             try:
-                navigation = Navigation(layout.obstacles, steer.bounds, wps, settings.nav_cell, clearance)
+                navigation = Navigation(layout.obstacles, steer.bounds, wps, settings.nav_cell, clearance,
+                                        dwell=layout.dwell if layout.waypoints is not None else None)
             except NavigationError as exc:
                 raise SceneError(str(exc)) from None
         pos = self._spawn(rng, n, steer.bounds or bounds, navigation, settings.radius)

@@ -292,3 +292,36 @@ def test_obstacles_stand_on_a_sloping_ground():
     # The box spans x 2..4, the column x -4.5..-3.5: each stands at the lowest ground
     # under it, so no edge floats.
     assert sorted(round(float(m[1, 3]), 6) for m in placed) == [-0.45, 0.2]
+
+
+def test_agents_stand_at_a_waypoint_for_its_dwell(clips):
+    # Two waypoints 12 m apart, the first with a 4-6 s dwell: agents arriving there stand
+    # (the locomotion slows to the idle clip) about that long, then walk on.
+    layout = parse_scene({"bounds": [-10, -10, 10, 10],
+                          "waypoints": [{"at": [-6, 0], "dwell": [4, 6]}, [6, 0]]})
+    assert layout.dwell.tolist() == [[4.0, 6.0], [0.0, 0.0]]
+    nav = Navigation(layout.obstacles, layout.bounds, layout.waypoints, 0.5, RADIUS + 0.05, dwell=layout.dwell)
+    n = 6
+    crowd = Crowd(np.stack([np.full(n, 3.0), np.linspace(-3, 3, n)], 1), RADIUS, 1.2,
+                  settings=SteeringSettings(bounds=layout.bounds), seed=2, navigation=nav)
+    crowd.waypoint[:] = 0
+    crowd.goal = nav.waypoints[crowd.waypoint].copy()
+    loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position, np.zeros(n))
+    crowd.position = loco.position
+    dt = 1 / 30
+    stood = np.zeros(n)               # seconds spent standing at the first waypoint
+    slow_while_standing = []
+    for _ in range(int(30 / dt)):
+        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+        crowd.resolve_overlaps()
+        standing = crowd.dwell_left > 0
+        stood += standing * dt
+        if standing.any():
+            slow_while_standing.append(float(np.median(loco.speed[standing])))
+    print(f"\nstood {stood.round(1)} s, median speed while standing {np.median(slow_while_standing):.3f} m/s, "
+          f"waypoints reached {crowd.goals_reached}")
+    assert np.all((stood > 3.9) & (stood < 6.1 * 2)), stood      # each stood there once or twice
+    assert np.median(slow_while_standing) < 0.2                    # standing, not walking on the spot
+    assert np.all(crowd.goals_reached >= 2)                        # and walked on
+    with pytest.raises(NavigationError, match=r"waypoint 0: dwell .*0 <= min <= max"):
+        parse_scene({"waypoints": [{"at": [0, 0], "dwell": [5, 2]}, [1, 1]]})
