@@ -425,7 +425,7 @@ def spread_waypoints(obstacles: Obstacles, bounds, count: int = 16, clearance: f
     return cand[chosen]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class SceneLayout:
     """What a scene file holds: obstacles, waypoints (None: spread automatically), their
     dwell times ((K, 2) [min, max] seconds, or None) and the walkable bounds (None: sized
