@@ -55,6 +55,11 @@ class SteeringSettings:
     projection_iterations: Jacobi passes of :meth:`Crowd.resolve_overlaps`.
     waypoint_radius: with navigation, a waypoint this close counts as reached (wider
         than goal_radius: many agents share a waypoint and cannot all stand on it).
+    pass_right: share of an agent's avoidance push also turned to its right (0: none).
+        Oncoming agents then step aside the same way and a counterflow through a gap
+        forms lanes instead of a jam: 300 agents crossing examples/plaza.json (walls with
+        two 3 m gaps) for 60 s, four seeds, reached 346 waypoints on average with 0 and
+        74 of them none; with 0.2 480 and 20, 0.3 489 and 18, 0.4 461 and 26.
     """
 
     bounds: tuple | None = (-20.0, -20.0, 20.0, 20.0)
@@ -71,6 +76,7 @@ class SteeringSettings:
     wall_distance: float = 1.0
     projection_iterations: int = 12
     waypoint_radius: float = 2.0
+    pass_right: float = 0.3
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -207,6 +213,14 @@ class Crowd:
             push = s.separation_strength * np.maximum(pen, 0.0) / np.maximum(d, 1e-9)
             want[:, 0] += (sx * mag - xx * push).sum(axis=1)
             want[:, 1] += (sz * mag - xz * push).sum(axis=1)
+            if s.pass_right:
+                # Passing on the right: a share of each agent's avoidance turned to its
+                # own right (of its velocity), the same for everyone, so oncoming
+                # agents step aside the same way and counterflows form lanes.
+                strength = s.pass_right * (sl * mag).sum(axis=1)
+                speed = np.maximum(np.hypot(vx, vz), 1e-9)
+                want[:, 0] += strength * -vz / speed
+                want[:, 1] += strength * vx / speed
         # static obstacles: pushed off within the personal space
         if self.navigation is not None and self.navigation.obstacles.count:
             reach = self.radius + s.personal_space

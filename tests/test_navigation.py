@@ -325,3 +325,31 @@ def test_agents_stand_at_a_waypoint_for_its_dwell(clips):
     assert np.all(crowd.goals_reached >= 2)                        # and walked on
     with pytest.raises(NavigationError, match=r"waypoint 0: dwell .*0 <= min <= max"):
         parse_scene({"waypoints": [{"at": [0, 0], "dwell": [5, 2]}, [1, 1]]})
+
+
+def test_passing_on_the_right_turns_a_counterflow_jam_into_lanes(clips):
+    # 300 agents crossing the demo's plaza (walls with two 3 m gaps, columns, kiosks,
+    # waypoints that hold agents a while) for 60 s, the same start either way: without
+    # a side to pass on, oncoming agents block each other in the gaps. Over four seeds
+    # this reached 331-361 waypoints without and 462-505 with (SteeringSettings doc).
+    from pathlib import Path
+
+    layout = read_scene(Path(__file__).resolve().parents[1] / "examples" / "plaza.json")
+    ob = layout.obstacles
+    rng = np.random.default_rng(10)
+    start = rng.uniform(-15, 15, (300, 2))
+    for _ in range(100):
+        bad = ob.signed_distance(start)[0] < 0.4
+        start[bad] = rng.uniform(-15, 15, (int(bad.sum()), 2))
+    reached, stuck = {}, {}
+    for share in (0.0, 0.3):
+        nav = Navigation(ob, layout.bounds, layout.waypoints, 0.5, RADIUS + 0.05, dwell=layout.dwell)
+        crowd = Crowd(start.copy(), RADIUS, np.random.default_rng(20).uniform(1.0, 1.5, 300),
+                      settings=SteeringSettings(bounds=layout.bounds, pass_right=share), seed=0, navigation=nav)
+        deepest, _ = _simulate(clips, crowd, 60.0)
+        reached[share] = int(crowd.goals_reached.sum())
+        stuck[share] = int((crowd.goals_reached == 0).sum())
+        assert deepest <= 1e-6
+    print(f"\nplaza, 300 agents, 60 s: waypoints reached {reached}, agents that reached none {stuck}")
+    assert reached[0.3] >= 1.2 * reached[0.0], reached
+    assert stuck[0.3] < stuck[0.0], stuck

@@ -1,0 +1,145 @@
+"""Crowd navigation timings and outcomes (printed, never asserted).
+
+    python benchmarks/bench_navigation.py [--scene examples/plaza.json] [--counts 1000,5000]
+                                          [--seconds 60] [--agents 300]
+
+1. Building the flow fields (:class:`runtime.navigation.Navigation`: the grid, its
+   16-connected graph, one multi-source Dijkstra, the descent directions) for the
+   scene's obstacles over squares of 32, 64 and 128 m at 0.5 m cells, 16 waypoints.
+2. Per frame, for ``--counts`` agents on the 92 m square a 1,000-character crowd
+   walks (density 0.12 a square metre): the flow-field lookup
+   (:meth:`~runtime.navigation.Navigation.sample`), the whole steering step
+   (:meth:`runtime.crowd.Crowd.desired_velocity`) and the overlap projection, each
+   against the same crowd without obstacles (best of 20 after a warm-up).
+3. Outcome: ``--agents`` walking between the scene's waypoints for ``--seconds``
+   simulated seconds, with flow fields and, the baseline in the same run, seeking the
+   same waypoints in a straight line (both passing oncoming agents on the right,
+   ``SteeringSettings.pass_right``), and with flow fields but without passing on the
+   right: waypoints reached, agents that reached none, the deepest a body got into an
+   obstacle.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import machine  # noqa: E402  (benchmarks/machine.py, beside this script)
+
+from runtime.crowd import Crowd, SteeringSettings  # noqa: E402
+from runtime.navigation import Navigation, Obstacles, read_scene, spread_waypoints  # noqa: E402
+
+SCENE = Path(__file__).resolve().parents[1] / "examples" / "plaza.json"
+
+
+def best(fn, repeats: int = 20) -> float:
+    fn()                                               # warm-up (numba kernels compile)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1000 * min(times)
+
+
+def _straight(nav: Navigation) -> Navigation:
+    """The baseline: the same waypoints sought in a straight line."""
+    def sample(points, waypoint):
+        to = nav.waypoints[np.asarray(waypoint)] - np.asarray(points, np.float64)
+        d = np.hypot(to[:, 0], to[:, 1])
+        return d, to / np.maximum(d, 1e-9)[:, None]
+    nav.sample = sample
+    return nav
+
+
+def _free_points(obstacles: Obstacles, bounds, n: int, rng, clearance: float) -> np.ndarray:
+    b = np.asarray(bounds, np.float64)
+    p = np.stack([rng.uniform(b[0] + 1, b[2] - 1, n), rng.uniform(b[1] + 1, b[3] - 1, n)], 1)
+    for _ in range(100):
+        bad = obstacles.signed_distance(p)[0] < clearance
+        if not bad.any():
+            break
+        p[bad] = np.stack([rng.uniform(b[0] + 1, b[2] - 1, int(bad.sum())),
+                           rng.uniform(b[1] + 1, b[3] - 1, int(bad.sum()))], 1)
+    return p
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--scene", type=Path, default=SCENE)
+    ap.add_argument("--counts", default="1000,5000")
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--agents", type=int, default=300)
+    a = ap.parse_args(argv)
+    layout = read_scene(a.scene)
+    obstacles = layout.obstacles
+    radius, clearance = 0.28, 0.33
+    print(f"machine: {machine.describe()}")
+    print(f"scene: {a.scene.name}, {obstacles.count} obstacles")
+
+    print("\n1. building the flow fields (0.5 m cells, 16 waypoints)")
+    for half in (16.0, 32.0, 64.0):
+        bounds = (-half, -half, half, half)
+        wps = spread_waypoints(obstacles, bounds, 16, clearance)
+        t0 = time.perf_counter()
+        nav = Navigation(obstacles, bounds, wps, 0.5, clearance)
+        print(f"  {2 * half:4.0f} m square: {nav.shape[1]} x {nav.shape[0]} cells, "
+              f"{1000 * (time.perf_counter() - t0):7.1f} ms")
+
+    print("\n2. per frame (best of 20), with the obstacles against without")
+    half = 0.5 * math.sqrt(1000 / 0.12)
+    bounds = (-half, -half, half, half)
+    nav = Navigation(obstacles, bounds, spread_waypoints(obstacles, bounds, 16, clearance), 0.5, clearance)
+    rng = np.random.default_rng(0)
+    for n in (int(x) for x in a.counts.split(",")):
+        pos = _free_points(obstacles, bounds, n, rng, clearance)
+        with_nav = Crowd(pos.copy(), radius, 1.3, settings=SteeringSettings(bounds=bounds), navigation=nav)
+        open_square = Crowd(pos.copy(), radius, 1.3, settings=SteeringSettings(bounds=bounds))
+        lookup = best(lambda c=with_nav: nav.sample(c.position, c.waypoint))
+        steer = [best(lambda c=c: c.desired_velocity(1 / 60)) for c in (with_nav, open_square)]
+        project = [best(lambda c=c: c.resolve_overlaps()) for c in (with_nav, open_square)]
+        print(f"  {n:6d} agents: flow-field lookup {lookup:6.2f} ms; steering {steer[0]:6.2f} ms "
+              f"(open square {steer[1]:.2f}); overlap projection {project[0]:6.2f} ms (open square "
+              f"{project[1]:.2f})")
+
+    print(f"\n3. {a.agents} agents between the scene's waypoints for {a.seconds:g} s (30 fps)")
+    from motions.defaults import default_clips
+    from runtime.animation import LocomotionClips
+    from runtime.locomotion import Locomotion
+
+    clips = LocomotionClips(default_clips(progress=False))
+    bounds = layout.bounds or (-16.0, -16.0, 16.0, 16.0)
+    wps, dwell = layout.waypoints, layout.dwell
+    if wps is None:
+        wps, dwell = spread_waypoints(obstacles, bounds, 16, clearance), None
+    start = _free_points(obstacles, bounds, a.agents, np.random.default_rng(1), 0.4)
+    for name in ("flow fields", "straight line", "no passing"):
+        nav = Navigation(obstacles, bounds, wps, 0.5, clearance, dwell=dwell)
+        if name == "straight line":
+            _straight(nav)
+        steer = SteeringSettings(bounds=bounds, pass_right=0.0 if name == "no passing" else 0.3)
+        crowd = Crowd(start.copy(), radius, np.random.default_rng(2).uniform(1.0, 1.5, a.agents),
+                      settings=steer, seed=3, navigation=nav)
+        loco = Locomotion([clips], np.zeros(a.agents, np.int64), crowd.position,
+                          np.random.default_rng(4).uniform(-np.pi, np.pi, a.agents))
+        crowd.position = loco.position
+        dt, deepest = 1 / 30, 0.0
+        for _ in range(int(a.seconds / dt)):
+            loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+            crowd.resolve_overlaps()
+            deepest = max(deepest, float((radius - obstacles.signed_distance(crowd.position)[0]).max()))
+        print(f"  {name:13s}: {int(crowd.goals_reached.sum()):5d} waypoints reached, "
+              f"{int((crowd.goals_reached == 0).sum()):4d} agents reached none, deepest in an obstacle "
+              f"{1000 * max(deepest, 0.0):.2f} mm")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
