@@ -34,7 +34,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import machine  # noqa: E402  (benchmarks/machine.py, beside this script)
 
 from runtime.crowd import Crowd, SteeringSettings  # noqa: E402
-from runtime.navigation import Navigation, Obstacles, read_scene, spread_waypoints  # noqa: E402
+from runtime.navigation import (  # noqa: E402
+    Navigation,
+    Obstacles,
+    read_scene,
+    spread_waypoints,
+    straight_line,
+)
 
 SCENE = Path(__file__).resolve().parents[1] / "examples" / "plaza.json"
 
@@ -47,16 +53,6 @@ def best(fn, repeats: int = 20) -> float:
         fn()
         times.append(time.perf_counter() - t0)
     return 1000 * min(times)
-
-
-def _straight(nav: Navigation) -> Navigation:
-    """The baseline: the same waypoints sought in a straight line."""
-    def sample(points, waypoint):
-        to = nav.waypoints[np.asarray(waypoint)] - np.asarray(points, np.float64)
-        d = np.hypot(to[:, 0], to[:, 1])
-        return d, to / np.maximum(d, 1e-9)[:, None]
-    nav.sample = sample
-    return nav
 
 
 def _free_points(obstacles: Obstacles, bounds, n: int, rng, clearance: float) -> np.ndarray:
@@ -123,7 +119,7 @@ def main(argv=None) -> int:
     for name in ("flow fields", "straight line", "no passing"):
         nav = Navigation(obstacles, bounds, wps, 0.5, clearance, dwell=dwell)
         if name == "straight line":
-            _straight(nav)
+            nav = straight_line(nav)
         steer = SteeringSettings(bounds=bounds, pass_right=0.0 if name == "no passing" else 0.3)
         crowd = Crowd(start.copy(), radius, np.random.default_rng(2).uniform(1.0, 1.5, a.agents),
                       settings=steer, seed=3, navigation=nav)

@@ -404,6 +404,24 @@ class Navigation:
         return dist, v / np.maximum(norm, 1e-12)[:, None]
 
 
+def straight_line(navigation: Navigation) -> Navigation:
+    """A copy of ``navigation`` that seeks its waypoints in a straight line, through
+    whatever stands between (its :meth:`~Navigation.sample` ignores the flow fields;
+    obstacles still push bodies off them): the baseline the flow fields are measured
+    against."""
+    import copy
+
+    out = copy.copy(navigation)
+
+    def sample(points, waypoint):
+        to = out.waypoints[np.asarray(waypoint, np.int64)] - np.asarray(points, np.float64).reshape(-1, 2)
+        d = np.hypot(to[:, 0], to[:, 1])
+        return d, to / np.maximum(d, 1e-9)[:, None]
+
+    out.sample = sample
+    return out
+
+
 def spread_waypoints(obstacles: Obstacles, bounds, count: int = 16, clearance: float = 0.35,
                      seed: int = 0) -> np.ndarray:
     """(count, 2) waypoints spread over the free part of ``bounds`` (farthest-point

@@ -25,6 +25,7 @@ from runtime.navigation import (
     parse_scene,
     read_scene,
     spread_waypoints,
+    straight_line,
 )
 
 RADIUS = 0.28
@@ -139,17 +140,6 @@ def _simulate(clips, crowd, seconds, dt=1 / 30):
     return deepest, worst_overlap
 
 
-def _straight_line(nav):
-    """The baseline: the same waypoints, sought in a straight line (the obstacles still
-    push bodies off them)."""
-    def sample(points, waypoint):
-        to = nav.waypoints[np.asarray(waypoint)] - np.asarray(points, np.float64)
-        d = np.hypot(to[:, 0], to[:, 1])
-        return d, to / np.maximum(d, 1e-9)[:, None]
-    nav.sample = sample
-    return nav
-
-
 #: A courtyard open to +z (three walls round (0, 0)) and a waypoint behind its back wall.
 COURTYARD = Obstacles(boxes=[(0.0, -3.0, 4.0, 0.2, 0.0, 3.0), (-4.0, 0.0, 0.2, 3.0, 0.0, 3.0),
                              (4.0, 0.0, 0.2, 3.0, 0.0, 3.0)])
@@ -164,7 +154,7 @@ def test_agents_walk_out_of_a_courtyard_that_traps_straight_line_seeking(clips):
     for name in ("flow", "straight"):
         nav = Navigation(COURTYARD, (-12, -12, 12, 12), [[0.0, -9.0], [0.0, 9.0]], 0.5, RADIUS + 0.05)
         if name == "straight":
-            _straight_line(nav)
+            nav = straight_line(nav)
         crowd = Crowd(start.copy(), RADIUS, 1.2, settings=SteeringSettings(bounds=(-12, -12, 12, 12)), seed=3,
                       navigation=nav)
         crowd.waypoint[:] = 0
