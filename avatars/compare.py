@@ -64,6 +64,7 @@ class ShapeComparison:
     distance: (V,) metres, signed, of each vertex of ``after`` from ``before``'s surface.
     region: (V,) region name of each vertex of ``after``.
     regions: {region: {"area_share", "mean_mm", "p05_mm", "p95_mm"}}, area-weighted.
+    mean_mm: the area-weighted mean distance over the whole surface.
     fit_rms_mm: the rigid fit's residual (root mean square over the fitting regions).
     before, after: both avatars in the T-pose, ``after`` aligned onto ``before``.
     """
@@ -71,13 +72,13 @@ class ShapeComparison:
     distance: np.ndarray
     region: np.ndarray
     regions: dict
+    mean_mm: float
     fit_rms_mm: float
     before: Avatar
     after: Avatar
 
     def to_json(self) -> dict:
-        return {"regions": self.regions, "fit_rms_mm": self.fit_rms_mm,
-                "mean_mm": float(np.average(self.distance, weights=_vertex_areas(self.after)) * 1000)}
+        return {"regions": self.regions, "fit_rms_mm": self.fit_rms_mm, "mean_mm": self.mean_mm}
 
 
 def _vertex_areas(avatar: Avatar) -> np.ndarray:
@@ -225,7 +226,8 @@ def compare_shapes(before: Avatar, after: Avatar, iterations: int = 30, trim: fl
         regions[name] = {"area_share": float(area[k].sum() / area.sum()),
                          "mean_mm": float(np.average(d[k], weights=area[k]) * 1000),
                          "p05_mm": p05 * 1000, "p95_mm": p95 * 1000}
-    return ShapeComparison(d, region, regions, rms * 1000, a, b)
+    mean_mm = float(np.average(d, weights=area) * 1000)
+    return ShapeComparison(d, region, regions, mean_mm, rms * 1000, a, b)
 
 
 def heat_colors(distance, limit: float = 0.02) -> np.ndarray:

@@ -107,14 +107,21 @@ class Scene:
         root[:, [0, 2]] = self.clip.root_translation[0, [0, 2]]
         return skinning_matrices(forward_kinematics(self.av.skeleton, rot, root), self.ib)
 
-    def renderer(self, mode) -> Renderer:
-        base, _, suffix = mode.rpartition("-")
-        return self.variants["-" + suffix].r if base and "-" + suffix in self.variants else self.r
-
-    def frame(self, mode, t, pos, heading, phase, tint, cam, near):
+    def _variant(self, mode):
+        """(scene, base mode) that draws ``mode``: "lod+baked-vs" is "lod+baked" drawn
+        by the "-vs" variant's scene; a mode without a variant suffix is this scene's."""
         base, _, suffix = mode.rpartition("-")
         if base and "-" + suffix in self.variants:
-            return self.variants["-" + suffix].frame(base, t, pos, heading, phase, tint, cam, near)
+            return self.variants["-" + suffix], base
+        return self, mode
+
+    def renderer(self, mode) -> Renderer:
+        return self._variant(mode)[0].r
+
+    def frame(self, mode, t, pos, heading, phase, tint, cam, near):
+        scene, base = self._variant(mode)
+        if scene is not self:
+            return scene.frame(base, t, pos, heading, phase, tint, cam, near)
         r = self.r
         if mode == "empty":
             r.begin_frame(cam)
