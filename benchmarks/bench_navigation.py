@@ -10,11 +10,16 @@
    walks (density 0.12 a square metre): the flow-field lookup
    (:meth:`~runtime.navigation.Navigation.sample`), the whole steering step
    (:meth:`runtime.crowd.Crowd.desired_velocity`) and the overlap projection, each
-   against the same crowd without obstacles (best of 20 after a warm-up).
+   against the same crowd without obstacles (best of 20 after a warm-up); and
+   replanning the ways round the crowd (:meth:`~runtime.navigation.Navigation.replan`,
+   every waypoint once in ``SteeringSettings.replan_interval`` = 2 s, spread over the
+   frames at 30 fps): its mean and worst time a frame over 4 s, and one waypoint's
+   replanning with the crowd measured afresh and with the last measure's step costs.
 3. Outcome: ``--agents`` walking between the scene's waypoints for ``--seconds``
-   simulated seconds, with flow fields and, the baseline in the same run, seeking the
-   same waypoints in a straight line (both passing oncoming agents on the right,
-   ``SteeringSettings.pass_right``), and with flow fields but without passing on the
+   simulated seconds: with flow fields replanned round the crowd (the default), with
+   the shortest ways only, and (the baselines, in the same run) seeking the same
+   waypoints in a straight line (all three passing oncoming agents on the right,
+   ``SteeringSettings.pass_right``) and the shortest ways without passing on the
    right: waypoints reached, agents that reached none, the deepest a body got into an
    obstacle.
 """
@@ -67,6 +72,29 @@ def _free_points(obstacles: Obstacles, bounds, n: int, rng, clearance: float) ->
     return p
 
 
+def replanning_cost(nav: Navigation, crowd: Crowd, frames: int = 120, dt: float = 1 / 30):
+    """ms: replanning's mean and worst time a frame as the crowd schedules it over
+    ``frames``, and one waypoint's replanning with and without measuring the crowd."""
+    spent = []
+    real = nav.replan
+
+    def timed(*args, **kwargs):
+        t0 = time.perf_counter()
+        real(*args, **kwargs)
+        spent[-1] += time.perf_counter() - t0
+
+    nav.replan = timed
+    try:
+        for _ in range(frames):
+            spent.append(0.0)
+            crowd.desired_velocity(dt)
+    finally:
+        nav.replan = real
+    fresh = best(lambda: nav.replan(crowd.position, crowd.velocity, [0]), 5)
+    one = best(lambda: nav.replan(crowd.position, crowd.velocity, [0], refresh=False), 5)
+    return 1000 * float(np.mean(spent)), 1000 * max(spent), fresh, one
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scene", type=Path, default=SCENE)
@@ -104,6 +132,11 @@ def main(argv=None) -> int:
         print(f"  {n:6d} agents: flow-field lookup {lookup:6.2f} ms; steering {steer[0]:6.2f} ms "
               f"(open square {steer[1]:.2f}); overlap projection {project[0]:6.2f} ms (open square "
               f"{project[1]:.2f})")
+        crowd = Crowd(pos.copy(), radius, 1.3, settings=SteeringSettings(bounds=bounds), navigation=nav)
+        crowd.velocity = rng.normal(0.0, 1.0, (n, 2))
+        mean, worst, fresh, one = replanning_cost(nav, crowd)
+        print(f"  {n:6d} agents: replanning {mean:5.2f} ms a frame on average, worst {worst:5.1f} ms "
+              f"(a waypoint {one:.1f} ms, {fresh:.1f} ms with the crowd measured)")
 
     print(f"\n3. {a.agents} agents between the scene's waypoints for {a.seconds:g} s (30 fps)")
     from motions.defaults import default_clips
@@ -116,11 +149,12 @@ def main(argv=None) -> int:
     if wps is None:
         wps, dwell = spread_waypoints(obstacles, bounds, 16, clearance), None
     start = _free_points(obstacles, bounds, a.agents, np.random.default_rng(1), 0.4)
-    for name in ("flow fields", "straight line", "no passing"):
+    for name in ("replanned", "shortest ways", "straight line", "no passing"):
         nav = Navigation(obstacles, bounds, wps, 0.5, clearance, dwell=dwell)
         if name == "straight line":
             nav = straight_line(nav)
-        steer = SteeringSettings(bounds=bounds, pass_right=0.0 if name == "no passing" else 0.3)
+        steer = SteeringSettings(bounds=bounds, pass_right=0.0 if name == "no passing" else 0.3,
+                                 replan_interval=2.0 if name == "replanned" else 0.0)
         crowd = Crowd(start.copy(), radius, np.random.default_rng(2).uniform(1.0, 1.5, a.agents),
                       settings=steer, seed=3, navigation=nav)
         loco = Locomotion([clips], np.zeros(a.agents, np.int64), crowd.position,

@@ -27,6 +27,7 @@ goal, wander angle. Per frame:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,6 +61,15 @@ class SteeringSettings:
         forms lanes instead of a jam: 300 agents crossing examples/plaza.json (walls with
         two 3 m gaps) for 60 s, four seeds, reached 346 waypoints on average with 0 and
         74 of them none; with 0.2 480 and 20, 0.3 489 and 18, 0.4 461 and 26.
+    replan_interval: with navigation, seconds in which every waypoint's way is planned
+        again round the crowd as it stands (:meth:`runtime.navigation.Navigation.replan`:
+        a queue or an oncoming stream costs the time it takes to get through, so a
+        wider gap farther off is used), one waypoint after another over the frames;
+        0: the shortest ways only. 300 agents on examples/plaza.json for 60 s, four
+        seeds: 502 waypoints on average and 20.5 agents stuck along the shortest ways;
+        replanned every 1 s 635 and 0.25, every 2 s 620 and 2.5, every 4 s 596 and 2.
+        It costs about 3.5 ms a frame at 30 fps for 16 waypoints on a 92 m square
+        (benchmarks/bench_navigation.py).
     """
 
     bounds: tuple | None = (-20.0, -20.0, 20.0, 20.0)
@@ -77,6 +87,7 @@ class SteeringSettings:
     projection_iterations: int = 12
     waypoint_radius: float = 2.0
     pass_right: float = 0.3
+    replan_interval: float = 2.0
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -85,6 +96,8 @@ class SteeringSettings:
                 raise CrowdError(f"bounds {self.bounds}: expected (xmin, zmin, xmax, zmax) with min < max")
         if self.max_neighbours < 1 or self.projection_iterations < 0:
             raise CrowdError("max_neighbours must be >= 1 and projection_iterations >= 0")
+        if not self.replan_interval >= 0:
+            raise CrowdError(f"replan_interval {self.replan_interval}: expected seconds >= 0")
 
 
 class Crowd:
@@ -123,6 +136,10 @@ class Crowd:
         #: seconds each agent still stands at its waypoint (navigation's dwell)
         self.dwell_left = np.zeros(n)
         self.heading = np.zeros(n)
+        self._replan_clock, self._replan_next, self._measured_ago = 0.0, 0, math.inf
+        #: (N, 2) velocity averaged over the last seconds (``flow_time``), as replanning
+        #: wants the crowd's progress, not the jostle of a jam
+        self.mean_velocity = np.zeros((n, 2))
         #: neighbour search: "numba" (compiled grid) or "kdtree" (scipy)
         self.backend = "numba"
 
@@ -246,6 +263,31 @@ class Crowd:
             self.waypoint[which] = (self.waypoint[which] + step) % k
             self.goal = self.navigation.waypoints[self.waypoint].copy()
 
+    def _replan(self, dt: float, k: int) -> None:
+        """Plan the ways to the waypoints that are due again round the crowd, in turn, so
+        that each is planned once every ``replan_interval`` seconds."""
+        interval = self.settings.replan_interval
+        if interval <= 0:
+            return
+        a = 1.0 - math.exp(-dt / 2.0)
+        self.mean_velocity += a * (self.velocity - self.mean_velocity)
+        self._replan_clock += dt
+        self._measured_ago += dt
+        due = int(self._replan_clock * k / interval)
+        if due <= 0:
+            return
+        self._replan_clock -= due * interval / k
+        ks = (self._replan_next + np.arange(min(due, k))) % k
+        self._replan_next = int(ks[-1] + 1) % k
+        # The crowd is measured four times an interval; the waypoints due in between
+        # reuse the last measure's step costs.
+        refresh = self._measured_ago >= 0.25 * interval
+        if refresh:
+            self._measured_ago = 0.0
+        speed = float(np.median(self.desired_speed)) if self.count else 1.3
+        self.navigation.replan(self.position, self.mean_velocity, ks, free_speed=max(speed, 0.1),
+                               refresh=refresh)
+
     def _way_to_goals(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Distance (N,) left to each agent's goal and the unit direction (N, 2) to walk
         in: straight, or down the waypoint's flow field with navigation. Agents that
@@ -265,6 +307,7 @@ class Crowd:
                 dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
             return dist, to_goal / np.maximum(dist, 1e-9)[:, None]
         k = len(nav.waypoints)
+        self._replan(dt, k)
         # Agents standing at a waypoint (its dwell) count down, then walk on.
         standing = self.dwell_left > 0
         if np.any(standing):

@@ -19,9 +19,19 @@ up to 3 %). From each cell the first step of the shortest way is the neighbour d
 which that distance falls fastest; agents read these directions bilinearly at their
 positions each frame, all at once (a flow field, as crowd systems use for many agents
 sharing few goals: one field per waypoint, not one path per agent). Goals are the
-waypoints: an agent that reaches one picks another at random. The fields know nothing
-of the crowd itself: everyone takes the shortest way, and a narrow gap on it jams
-before a wider one farther off is used.
+waypoints: an agent that reaches one picks another at random.
+
+The shortest way is not the quickest once a crowd is on it: a narrow gap jams while a
+wider one farther off stands empty, and two streams meeting head-on in one gap block
+each other. :meth:`Navigation.replan` therefore plans the ways again round the crowd
+as it stands, in the manner of continuum crowds (Treuille, Cooper and Popović 2006):
+the crowd's density and mean velocity are spread on the grid, each step costs the time
+it takes at the speed one can walk it there (free where the crowd is thin; in a dense
+crowd its own speed along the step, so that walking with a stream is cheap and against
+one or into a queue dear), and a Dijkstra per waypoint on the directed grid gives the
+cost to go, whose cheapest first steps become the new directions. The crowd replans
+every waypoint once every ``SteeringSettings.replan_interval`` seconds, a waypoint or
+two a frame.
 
 A scene file (:func:`read_scene`) is JSON::
 
@@ -279,31 +289,48 @@ class Navigation:
             raise NavigationError(f"dwell: expected ({len(wp)}, 2) [min, max] seconds with 0 <= min <= max")
         #: (K, 2) seconds an agent arriving at each waypoint stands there (uniform in [min, max])
         self.dwell = d
-        # The 16-connected grid graph over the free cells, edges weighted by length.
-        flat = free.ravel()
-        idx = np.arange(nz * nx).reshape(nz, nx)
-        rows, cols, lens = [], [], []
+        # The 16-connected grid graph over the free cells, edges weighted by length:
+        # a move is walkable where its cell, the cell it reaches and the cells it passes
+        # through are free (no corner cutting past a blocked cell). Entry (b, a) of the
+        # graph is the step from cell a to cell b, so that a Dijkstra from a waypoint sums
+        # the cost of walking *to* it (the same while steps cost their length).
+        pad = np.pad(free, 2, constant_values=False)
+        valid = []
         for dz, dx, through in _MOVES:
-            if dz < 0 or (dz == 0 and dx < 0):
-                continue                             # each edge once; the graph is made symmetric
-            a = idx[max(0, -dz):nz - max(0, dz), max(0, -dx):nx - max(0, dx)].ravel()
-            ok = flat[a] & flat[a + dz * nx + dx]
-            for tz, tx in through:                   # no corner cutting past a blocked cell
-                ok &= flat[a + tz * nx + tx]
-            rows.append(a[ok])
-            cols.append(a[ok] + dz * nx + dx)
-            lens.append(np.full(int(ok.sum()), cell * math.hypot(dz, dx)))
-        r, c, w = np.concatenate(rows), np.concatenate(cols), np.concatenate(lens)
-        graph = coo_matrix((np.concatenate([w, w]), (np.concatenate([r, c]), np.concatenate([c, r]))),
+            ok = free & pad[2 + dz:2 + dz + nz, 2 + dx:2 + dx + nx]
+            for tz, tx in through:
+                ok = ok & pad[2 + tz:2 + tz + nz, 2 + tx:2 + tx + nx]
+            valid.append(ok)
+        self._valid = np.stack(valid)                    # (16, nz, nx)
+        m, src = np.nonzero(self._valid.reshape(len(_MOVES), -1))
+        offset = np.array([dz * nx + dx for dz, dx, _ in _MOVES])
+        self._length = np.array([cell * math.hypot(dz, dx) for dz, dx, _ in _MOVES])
+        order = coo_matrix((np.arange(len(m), dtype=np.float64), (src + offset[m], src)),
                            shape=(nz * nx, nz * nx)).tocsr()
+        slot = order.data.astype(np.int64)               # edge (in valid's order) of each slot
+        #: flat index into a (16, nz, nx) array of move costs of each slot of the graph
+        self._graph_slots = np.flatnonzero(self._valid.ravel())[slot]
+        graph = order.copy()
+        graph.data = self._length[m][slot]
+        self._graph = graph
+        self._step_cost = None                           # (cost, graph) of the last measured crowd
         # Each waypoint starts from the nearest free cell centre, plus the straight
         # distance from the waypoint to it.
         start = self._nearest_free(wp)
-        dist = dijkstra(graph, directed=True, indices=start)             # (K, cells); graph symmetric
+        self._start = start
         centre = np.stack([b[0] + cell * (start % nx), b[1] + cell * (start // nx)], 1)
-        dist += np.linalg.norm(wp - centre, axis=1)[:, None]
+        self._start_offset = np.linalg.norm(wp - centre, axis=1)
+        dist = dijkstra(graph, directed=True, indices=start)             # (K, cells); graph symmetric
+        dist += self._start_offset[:, None]
+        #: (K, nz, nx) walking distance (metres) from each cell centre to each waypoint
         self.distance = dist.reshape(len(wp), nz, nx)
+        #: (K, nz, nx, 2) unit direction to walk in from each cell (x, z): down
+        #: ``distance``, or down the crowd-aware cost after :meth:`replan`
         self.direction = self._descent(self.distance)
+        #: (nz, nx) persons a square metre and (nz, nx, 2) their mean velocity (m/s) at
+        #: the last :meth:`replan` (zero before)
+        self.density = np.zeros((nz, nx))
+        self.flow = np.zeros((nz, nx, 2))
 
     def _nearest_free(self, p: np.ndarray) -> np.ndarray:
         """(N,) flat index of the free cell whose centre is nearest each point."""
@@ -343,6 +370,107 @@ class Navigation:
             best = np.where(take, slope, best)
             out[take] = (dx / length, dz / length)
         return out
+
+    def crowd_fields(self, positions, velocities, smoothing: float = 0.75) -> tuple[np.ndarray, np.ndarray]:
+        """The crowd on the grid: (nz, nx) persons a square metre and (nz, nx, 2) their
+        mean velocity (m/s), from agents at ``positions`` (N, 2) walking at
+        ``velocities`` (N, 2), each spread bilinearly over its four nearest cell centres
+        and then over a Gaussian of ``smoothing`` metres (a body covers about 0.2 m²:
+        density is a neighbourhood's, not a cell's)."""
+        from scipy.ndimage import gaussian_filter
+
+        nz, nx = self.shape
+        p = np.asarray(positions, np.float64).reshape(-1, 2)
+        v = np.asarray(velocities, np.float64).reshape(-1, 2)
+        fx = np.clip((p[:, 0] - self.bounds[0]) / self.cell, 0, nx - 1 - 1e-9)
+        fz = np.clip((p[:, 1] - self.bounds[1]) / self.cell, 0, nz - 1 - 1e-9)
+        i0, k0 = np.floor(fx).astype(np.int64), np.floor(fz).astype(np.int64)
+        a, c = fx - i0, fz - k0
+        idx = np.concatenate([k0 * nx + i0, k0 * nx + i0 + 1, (k0 + 1) * nx + i0, (k0 + 1) * nx + i0 + 1])
+        w = np.concatenate([(1 - a) * (1 - c), a * (1 - c), (1 - a) * c, a * c])
+        size = nz * nx
+        count = np.bincount(idx, w, size).reshape(nz, nx)
+        mx = np.bincount(idx, w * np.tile(v[:, 0], 4), size).reshape(nz, nx)
+        mz = np.bincount(idx, w * np.tile(v[:, 1], 4), size).reshape(nz, nx)
+        sigma = smoothing / self.cell
+        count, mx, mz = (gaussian_filter(x, sigma, mode="constant") for x in (count, mx, mz))
+        density = count / (self.cell * self.cell)
+        flow = np.stack([mx, mz], -1) / np.maximum(count, 1e-6)[..., None]
+        return density, flow
+
+    def replan(self, positions, velocities, waypoints=None, free_speed: float = 1.3,
+               density_range=(0.3, 1.5), slowest: float = 0.1, refresh: bool = True) -> None:
+        """Recompute the walking directions to ``waypoints`` (indices; None: all) for a
+        crowd at ``positions`` (N, 2) walking at ``velocities`` (N, 2), as continuum
+        crowds do (Treuille, Cooper and Popović 2006): each step of the grid costs the
+        time it takes, its length over the speed one can walk it at. Below
+        ``density_range[0]`` persons a square metre that is ``free_speed``; above
+        ``density_range[1]`` it is the crowd's own speed along the step (its mean
+        velocity there projected on the step: walking with a stream costs little,
+        against it or into a standing jam a great deal), never under ``slowest`` times
+        ``free_speed``; in between, a blend. One sparse Dijkstra a waypoint on the same
+        16-connected grid, then its descent directions, in place of
+        :attr:`direction` (:attr:`distance` stays the walking distance, which says
+        when a waypoint is reached). ``refresh``: measure the crowd afresh (False:
+        reuse the step costs of the last call where there was one). The crowd calls
+        this for a waypoint or two a frame (``SteeringSettings.replan_interval``;
+        timings in benchmarks/bench_navigation.py)."""
+        from scipy.sparse.csgraph import dijkstra
+
+        ks = np.arange(len(self.waypoints)) if waypoints is None else np.asarray(waypoints, np.int64).ravel()
+        if not len(ks):
+            return
+        lo, hi = (float(x) for x in density_range)
+        if not (0 <= lo < hi and 0 < slowest <= 1 and free_speed > 0):
+            raise NavigationError("replan: expected 0 <= density_range[0] < density_range[1], "
+                                  "0 < slowest <= 1 and free_speed > 0")
+        nz, nx = self.shape
+        if not refresh and self._step_cost is not None:
+            cost, graph = self._step_cost
+        else:
+            cost, graph = self._measure(positions, velocities, free_speed, lo, hi, slowest)
+        field = dijkstra(graph, directed=True, indices=self._start[ks]) + self._start_offset[ks, None]
+        self.direction[ks] = self._first_steps(field.reshape(len(ks), nz, nx), cost)
+
+    def _measure(self, positions, velocities, free_speed, lo, hi, slowest):
+        """The crowd's fields and each move's cost (16, nz, nx) from them, with the
+        graph of those costs (see :meth:`replan`)."""
+        from scipy.sparse import csr_matrix
+
+        self.density, self.flow = self.crowd_fields(positions, velocities)
+        nz, nx = self.shape
+        rho = np.pad(self.density, 2)
+        fx, fz = (np.pad(self.flow[..., i], 2) for i in (0, 1))
+        cost = np.full((len(_MOVES), nz, nx), np.inf)
+        for m, (dz, dx, _) in enumerate(_MOVES):
+            here, there = np.s_[2:2 + nz, 2:2 + nx], np.s_[2 + dz:2 + dz + nz, 2 + dx:2 + dx + nx]
+            crowd = np.clip(0.5 * (rho[here] + rho[there]) - lo, 0.0, hi - lo) / (hi - lo)
+            along = 0.5 * ((fx[here] + fx[there]) * dx + (fz[here] + fz[there]) * dz) / (math.hypot(dz, dx)
+                                                                                        * free_speed)
+            speed = (1.0 - crowd) + crowd * np.clip(along, slowest, 1.0)
+            cost[m] = np.where(self._valid[m], self._length[m] / speed, np.inf)
+        g = self._graph
+        graph = csr_matrix((cost.ravel()[self._graph_slots], g.indices, g.indptr), shape=g.shape)
+        self._step_cost = cost, graph
+        return cost, graph
+
+    def _first_steps(self, field: np.ndarray, cost: np.ndarray) -> np.ndarray:
+        """(K, nz, nx, 2) unit directions of the first step of the cheapest way from
+        each cell, given the cost-to-go ``field`` (K, nz, nx) and each move's cost
+        ``cost`` (16, nz, nx): the move whose cost plus the cost to go from where it
+        leads is least (zero where none leads on: blocked, unreachable, the waypoint's
+        own cell). Unlike the steepest descent of :meth:`_descent`, right where steps
+        cost differently in different directions (against a stream, say)."""
+        k, nz, nx = field.shape
+        pad = np.pad(field, ((0, 0), (2, 2), (2, 2)), constant_values=np.inf)
+        total = np.empty((len(_MOVES), k, nz, nx))
+        for m, (dz, dx, _) in enumerate(_MOVES):
+            np.add(cost[m], pad[:, 2 + dz:2 + dz + nz, 2 + dx:2 + dx + nx], out=total[m])
+        best = total.argmin(0)
+        on = np.take_along_axis(total, best[None], 0)[0] < field + 1e-6
+        steps = np.array([(dx, dz) for dz, dx, _ in _MOVES], np.float64)
+        steps /= np.hypot(steps[:, 0], steps[:, 1])[:, None]
+        return np.where(on[..., None], steps[best], 0.0)
 
     def near_obstacles(self, points, within: float) -> np.ndarray:
         """(N,) bool: the ground points that may lie within ``within`` metres of an
@@ -419,6 +547,7 @@ def straight_line(navigation: Navigation) -> Navigation:
         return d, to / np.maximum(d, 1e-9)[:, None]
 
     out.sample = sample
+    out.replan = lambda *args, **kwargs: None        # nothing to replan: the line is straight
     return out
 
 

@@ -109,6 +109,58 @@ def test_flow_fields_lead_around_a_wall_by_nearly_the_shortest_way():
     assert np.linalg.norm(end - [-4.0, 0.0]) < 0.2
 
 
+def test_the_crowd_on_the_grid_has_its_density_and_velocity():
+    nav = Navigation(Obstacles(), (-10, -10, 10, 10), [[-8.0, 0.0], [8.0, 0.0]], cell=0.5, clearance=0.35)
+    # People on a 0.8 m lattice over a 6 x 6 m square: 1.56 a square metre, walking +x
+    # at 1.2 m/s; one more standing far off.
+    g = np.arange(-3.0, 3.01, 0.8)
+    block = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
+    pos = np.concatenate([block, [[7.0, 7.0]]])
+    vel = np.concatenate([np.tile([1.2, 0.0], (len(block), 1)), [[0.0, 0.0]]])
+    density, flow = nav.crowd_fields(pos, vel)
+    centre = density[18:23, 18:23]                                  # cells within 1 m of (0, 0)
+    assert abs(centre.mean() - 1 / 0.64) < 0.1 * (1 / 0.64), centre.mean()
+    assert np.allclose(flow[18:23, 18:23], [1.2, 0.0], atol=1e-6)
+    assert abs(density.sum() * 0.25 - len(pos)) < 0.5                 # everyone counted once
+    assert density[0:4, 0:4].max() < 1e-3                           # nobody far from them
+    with pytest.raises(NavigationError, match="density_range"):
+        nav.replan(pos, vel, density_range=(2.0, 1.0))
+    from runtime.crowd import CrowdError
+    with pytest.raises(CrowdError, match="replan_interval"):
+        SteeringSettings(replan_interval=-1.0)
+
+
+def test_replanned_ways_go_round_a_standing_crowd_but_walk_with_a_stream():
+    # An open square; the waypoint 8 m to the west. Between, a 4 x 4 m block of people
+    # at 2.5 a square metre: standing, the way goes round them; walking west at the
+    # free speed, it goes straight through, with the stream.
+    nav = Navigation(Obstacles(), (-12, -12, 12, 12), [[-8.0, 0.0], [8.0, 0.0]], cell=0.5, clearance=0.35)
+    g = np.arange(-2.0, 2.01, 0.63)
+    block = np.stack(np.meshgrid(g - 2.0, g), -1).reshape(-1, 2)    # centred on (-2, 0)
+    _, straight, _ = _walk(nav, (4.0, 0.0), 0)
+    paths = {}
+    for name, v in (("standing", (0.0, 0.0)), ("with", (-1.3, 0.0)), ("against", (1.3, 0.0))):
+        nav.replan(block, np.tile(v, (len(block), 1)), [0], free_speed=1.3)
+        p = np.array([[4.0, 0.0]])
+        furthest = 0.0
+        for _ in range(800):
+            d, w = nav.sample(p, [0])
+            if d[0] < 0.1:
+                break
+            p = p + 0.05 * w
+            furthest = max(furthest, abs(float(p[0, 1])))
+        paths[name] = furthest
+        assert np.linalg.norm(p[0] - [-8.0, 0.0]) < 0.2, name    # every way still arrives
+    assert nav.density.max() > 2.0
+    print(f"\nfarthest from the straight line: {paths} (m); straight way {straight:.2f} m")
+    assert paths["standing"] >= 2.0 and paths["against"] >= 2.0     # round the block's side (2 m)
+    assert paths["with"] <= 0.3
+    # An empty crowd plans the shortest ways again.
+    nav.replan(np.zeros((0, 2)), np.zeros((0, 2)))
+    _, length, _ = _walk(nav, (4.0, 0.0), 0)
+    assert length <= 1.02 * 12.0
+
+
 def test_waypoints_must_be_free_and_inside():
     ob = Obstacles(circles=[(0.0, 0.0, 1.0, 2.0)])
     with pytest.raises(NavigationError, match="waypoint 1 .* of an obstacle"):
@@ -317,11 +369,15 @@ def test_agents_stand_at_a_waypoint_for_its_dwell(clips):
         parse_scene({"waypoints": [{"at": [0, 0], "dwell": [5, 2]}, [1, 1]]})
 
 
-def test_passing_on_the_right_turns_a_counterflow_jam_into_lanes(clips):
+def test_passing_on_the_right_and_replanning_round_the_crowd_unjam_the_plaza(clips):
     # 300 agents crossing the demo's plaza (walls with two 3 m gaps, columns, kiosks,
-    # waypoints that hold agents a while) for 60 s, the same start either way: without
-    # a side to pass on, oncoming agents block each other in the gaps. Over four seeds
-    # this reached 331-361 waypoints without and 462-505 with (SteeringSettings doc).
+    # waypoints that hold agents a while) for 60 s, the same start each time:
+    # 1. along the shortest ways, with no side to pass on, oncoming agents block each
+    #    other in the gaps (four seeds: 331-361 waypoints);
+    # 2. passing on the right forms lanes (462-505);
+    # 3. replanning round the crowd every 2 s (the default) also sends the streams
+    #    through different gaps and round the queues (four other seeds: 502 -> 620 on
+    #    average, agents that reached none 20.5 -> 2.5; SteeringSettings doc).
     from pathlib import Path
 
     layout = read_scene(Path(__file__).resolve().parents[1] / "examples" / "plaza.json")
@@ -332,14 +388,55 @@ def test_passing_on_the_right_turns_a_counterflow_jam_into_lanes(clips):
         bad = ob.signed_distance(start)[0] < 0.4
         start[bad] = rng.uniform(-15, 15, (int(bad.sum()), 2))
     reached, stuck = {}, {}
-    for share in (0.0, 0.3):
+    for name, share, interval in (("no passing", 0.0, 0.0), ("passing", 0.3, 0.0), ("replanned", 0.3, 2.0)):
         nav = Navigation(ob, layout.bounds, layout.waypoints, 0.5, RADIUS + 0.05, dwell=layout.dwell)
-        crowd = Crowd(start.copy(), RADIUS, np.random.default_rng(20).uniform(1.0, 1.5, 300),
-                      settings=SteeringSettings(bounds=layout.bounds, pass_right=share), seed=0, navigation=nav)
+        steer = SteeringSettings(bounds=layout.bounds, pass_right=share, replan_interval=interval)
+        crowd = Crowd(start.copy(), RADIUS, np.random.default_rng(20).uniform(1.0, 1.5, 300), settings=steer,
+                      seed=0, navigation=nav)
         deepest, _ = _simulate(clips, crowd, 60.0)
-        reached[share] = int(crowd.goals_reached.sum())
-        stuck[share] = int((crowd.goals_reached == 0).sum())
+        reached[name] = int(crowd.goals_reached.sum())
+        stuck[name] = int((crowd.goals_reached == 0).sum())
         assert deepest <= 1e-6
     print(f"\nplaza, 300 agents, 60 s: waypoints reached {reached}, agents that reached none {stuck}")
-    assert reached[0.3] >= 1.2 * reached[0.0], reached
-    assert stuck[0.3] < stuck[0.0], stuck
+    assert reached["passing"] >= 1.2 * reached["no passing"], reached
+    assert stuck["passing"] < stuck["no passing"], stuck
+    assert reached["replanned"] >= 1.15 * reached["passing"], reached
+    assert stuck["replanned"] < stuck["passing"], stuck
+
+
+#: A wall across the square with a 1.4 m gap on the straight way and a 6 m gap 13 m aside.
+GAPS = Obstacles(boxes=[(-10.35, 0.0, 9.65, 0.2, 0.0, 2.5), (5.35, 0.0, 4.65, 0.2, 0.0, 2.5),
+                        (18.0, 0.0, 2.0, 0.2, 0.0, 2.5)])
+
+
+def test_replanning_sends_a_crowd_from_a_jammed_gap_to_a_wider_one(clips):
+    # 120 agents in a block south of the wall, all heading for a waypoint 10 m north of
+    # the narrow gap (then back south). Along the shortest ways everyone queues at the
+    # narrow gap; replanned round the crowd, the queue's cost sends some the long way,
+    # through the wide gap, and the queue itself flows better.
+    n, bounds = 120, (-20, -14, 20, 14)
+    rng = np.random.default_rng(0)
+    start = np.stack([rng.uniform(-5, 5, n), rng.uniform(-12, -3, n)], 1)
+    speed = rng.uniform(1.1, 1.4, n)
+    reached, wide = {}, {}
+    for interval in (0.0, 2.0):
+        nav = Navigation(GAPS, bounds, [[0.0, 10.0], [0.0, -13.0]], 0.5, RADIUS + 0.05)
+        crowd = Crowd(start.copy(), RADIUS, speed, settings=SteeringSettings(bounds=bounds, replan_interval=interval),
+                      seed=1, navigation=nav)
+        crowd.waypoint[:] = 0
+        crowd.goal = nav.waypoints[crowd.waypoint].copy()
+        loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position, np.zeros(n))
+        crowd.position = loco.position
+        through_wide = np.zeros(n, bool)
+        dt = 1 / 30
+        for _ in range(int(40 / dt)):
+            loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+            crowd.resolve_overlaps()
+            through_wide |= (np.abs(crowd.position[:, 1]) < 0.5) & (crowd.position[:, 0] > 9.0)
+        reached[interval] = int((crowd.goals_reached > 0).sum())
+        wide[interval] = int(through_wide.sum())
+    print(f"\n120 agents, narrow and wide gap, 40 s: reached the waypoint {reached}, "
+          f"through the wide gap {wide}")
+    assert wide[0.0] == 0                        # the shortest ways all lead through the narrow gap
+    assert wide[2.0] >= 10
+    assert reached[2.0] >= 1.5 * reached[0.0], reached
