@@ -510,11 +510,16 @@ def _one_clip(source, store, what: str, **bvh):
 
 
 def cmd_motions_export(args) -> int:
-    from avatars.vrma import write_vrma
+    from avatars.animation import export_motion
 
-    clip = _one_clip(args.source, _motion_store(args), "export", scale=args.scale, up=args.up, fps=args.fps)
-    out = write_vrma(args.out, clip)
-    print(f"wrote {out}: {clip.name!r} as VRM Animation ({clip.duration:.2f} s), for any VRM avatar")
+    out, clip = export_motion(args.source, args.out, onto=args.onto, ik=not args.no_ik, units=args.units,
+                              scale=args.scale, up=args.up, fps=args.fps, store=_motion_store(args))
+    if out.suffix.lower() == ".vrma":
+        print(f"wrote {out}: {clip.name!r} as VRM Animation ({clip.duration:.2f} s), for any VRM avatar")
+    else:
+        on = f"{Path(args.onto).name}'s skeleton" if args.onto else "the canonical humanoid"
+        print(f"wrote {out}: {clip.name!r} as BVH on {on} ({clip.skeleton.joint_count} joints, "
+              f"{clip.frame_count} frames at {clip.fps:g} fps, {args.units})")
     return 0
 
 
@@ -1048,9 +1053,15 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--in-place", action="store_true", help="remove the root's ground travel")
     s.set_defaults(func=cmd_motions_import)
     s = with_bvh(with_store(msub.add_parser(
-        "export", help="write a motion as VRM Animation (.vrma), which VRM applications play on any VRM")))
+        "export", help="write a motion as VRM Animation (.vrma), which VRM applications play on any VRM, "
+                       "or as BVH (.bvh), on the canonical humanoid or on a character's own skeleton")))
     s.add_argument("source", help="a stored or default clip's name, or a .bvh/.glb/.gltf/.txt file")
-    s.add_argument("out", help="OUT.vrma")
+    s.add_argument("out", help="OUT.vrma or OUT.bvh")
+    s.add_argument("--onto", metavar="CHARACTER",
+                   help="with .bvh: retarget onto this rigged character (.glb/.gltf/.vrm), "
+                        "written on its skeleton")
+    s.add_argument("--no-ik", action="store_true", help="with --onto: skip the foot-plant IK stage")
+    s.add_argument("--units", choices=("cm", "m"), default="cm", help="a written BVH's units (default cm)")
     s.set_defaults(func=cmd_motions_export)
     s = with_bvh(with_store(msub.add_parser(
         "retarget", help="put a motion onto a rigged character and write a GLB")))

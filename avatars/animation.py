@@ -125,3 +125,81 @@ def retarget_file(source, onto, out, *, scale: float = 1.0, up: str = "y",
         Path(report).write_text(json.dumps({"source": str(source), "onto": str(onto),
                                             "out": str(out), **result.to_json()}, indent=2))
     return result
+
+
+#: units a written BVH file may use, and metres per unit
+BVH_UNITS = {"cm": 0.01, "m": 1.0}
+
+
+def leaf_tips(avatar: Avatar) -> dict:
+    """{joint name: (3,) metres} for each leaf joint of ``avatar``'s skeleton (head,
+    hands, toes): from the joint to the farthest vertex it moves most, along the bone
+    that leads to it, in the joint's own rest frame; what a BVH file's End Sites hold,
+    so that the last bones of a chain have a length in the tools that draw bones
+    (Blender, MotionBuilder). A leaf no vertex follows most gets none."""
+    import numpy as np
+
+    from motions import quat
+
+    skel, mesh = avatar.skeleton, avatar.mesh
+    rest = skel.rest_global
+    owner = mesh.joints[np.arange(len(mesh.joints)), np.argmax(mesh.weights, axis=1)]
+    tips = {}
+    for j, kids in enumerate(skel.children):
+        parent = int(skel.parents[j])
+        mine = np.asarray(mesh.vertices, np.float64)[owner == j]
+        if kids or parent < 0 or not len(mine):
+            continue
+        joint = rest[j, :3, 3]
+        along = joint - rest[parent, :3, 3]
+        length = np.linalg.norm(along)
+        if length < 1e-9:
+            continue
+        along /= length
+        reach = float(((mine - joint) @ along).max())
+        if reach <= 0:
+            continue
+        local = quat.rotate(quat.conjugate(quat.from_matrix(rest[j, :3, :3])), along * reach)
+        tips[skel.names[j]] = np.asarray(local, np.float64)
+    return tips
+
+
+def export_motion(source, out, *, onto=None, ik: bool = True, units: str = "cm", scale: float = 1.0,
+                  up: str = "y", fps: float | None = None,
+                  store: MotionStore | None = None) -> tuple[Path, Clip]:
+    """Write ``source``'s one clip (a stored or default clip's name, or a motion file) to
+    ``out``: VRM Animation (``.vrma``: the canonical humanoid, which VRM applications
+    put onto any VRM), or BVH (``.bvh``, +Y up, in ``units``, ``cm`` or ``m``), on the
+    canonical humanoid or, with ``onto`` (a rigged .glb/.gltf/.vrm), retargeted onto that
+    character's own skeleton (its joint names, offsets and bone tips as End Sites) for
+    tools that animate it (Blender, MotionBuilder). scale, up, fps: for a BVH source.
+    Returns the path and the clip written."""
+    from motions.atomic import write_text
+
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in (".vrma", ".bvh"):
+        raise MotionSourceError(f"{out.name}: a motion is exported to .vrma (VRM Animation) or .bvh")
+    if suffix == ".vrma" and onto is not None:
+        raise MotionSourceError("a .vrma holds the canonical humanoid, which VRM applications retarget "
+                                "themselves; --onto applies to .bvh")
+    if units not in BVH_UNITS:
+        raise MotionSourceError(f"units {units!r}: expected one of {', '.join(BVH_UNITS)}")
+    clips = load_motion(source, scale=scale, up=up, fps=fps, store=store)
+    if len(clips) != 1:
+        raise MotionSourceError(f"{source} holds {len(clips)} clips; import the one to export with "
+                                f"'avatar motions import' and name it")
+    clip = clips[0]
+    if suffix == ".vrma":
+        from .vrma import write_vrma
+
+        return write_vrma(out, clip), clip
+    tips = None
+    if onto is not None:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", gltf.GltfWarning)
+            avatar, _ = gltf.read(onto)
+        clip = retarget_onto([clip], avatar, ik=ik).clips[0]
+        tips = leaf_tips(avatar)
+    text = bvh.dumps(clip, scale=BVH_UNITS[units], end_sites=tips)
+    return write_text(out, text), clip

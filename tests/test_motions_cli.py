@@ -113,10 +113,60 @@ def test_export_a_clip_as_vrm_animation(shared_data, tmp_path, capsys, monkeypat
         paths = sorted((c.target.path, doc.nodes[c.target.node].name) for c in anim.channels)
         assert ("translation", "hips") in paths and sum(p == "translation" for p, _ in paths) == 1
     assert main(["motions", "export", "walk02", str(tmp_path / "w.glb")]) == 2
-    assert "named .vrma" in capsys.readouterr().err
+    assert ".vrma (VRM Animation) or .bvh" in capsys.readouterr().err
     # A .vrma is a motion source like any other: stored, and retargeted onto a character.
     assert main(["motions", "import", str(tmp_path / "run.vrma"), "--name", "run-vrma"]) == 0
     out = tmp_path / "cesium-run.glb"
     assert main(["motions", "retarget", "run-vrma", "--onto", str(shared_data / "gltf" / "CesiumMan.glb"),
                  "-o", str(out)]) == 0
     gltf_validator(out)
+
+
+def test_export_bvh_on_the_canonical_humanoid_and_on_a_characters_skeleton(tmp_path, capsys, monkeypatch):
+    import numpy as np
+
+    from avatars.animation import retarget_onto
+    from motions import bvh, forward_kinematics
+    from motions.defaults import default_clips
+    from runtime.population import mannequin_avatar
+
+    monkeypatch.setenv("AVATAR_MOTIONS", str(tmp_path / "motions"))
+
+    def positions(clip):
+        return forward_kinematics(clip.skeleton, clip.rotations, clip.root_translation)[..., :3, 3]
+
+    # The canonical humanoid, in centimetres: read back, every joint of every frame where
+    # it was (to the printed precision, 1e-6 cm).
+    walk = default_clips(progress=False)["walk"]
+    out = tmp_path / "walk.bvh"
+    assert main(["motions", "export", "walk", str(out)]) == 0
+    assert "as BVH on the canonical humanoid" in capsys.readouterr().out
+    back = bvh.read(out, scale=0.01)
+    assert back.skeleton.names == walk.skeleton.names and back.frame_count == walk.frame_count
+    assert np.abs(positions(back) - positions(walk)).max() < 1e-5            # metres: 0.01 mm
+    assert abs(bvh.read_raw(out).joints[1].offset[1] / walk.skeleton.rest_translation[1, 1] - 100) < 1e-6
+    # Onto a character: its own joints and offsets, the retargeted motion, bone tips as
+    # End Sites (head, hands, feet or toes), in metres this time.
+    avatar = mannequin_avatar(1.8)
+    glb = gltf.write(tmp_path / "m.glb", avatar)
+    out = tmp_path / "m-run.bvh"
+    assert main(["motions", "export", "run", str(out), "--onto", str(glb), "--units", "m"]) == 0
+    assert "m.glb's skeleton" in capsys.readouterr().out
+    raw = bvh.read_raw(out)
+    back = bvh.read(out)
+    expected = retarget_onto([default_clips(progress=False)["run"]], gltf.read(glb)[0]).clips[0]
+    assert back.skeleton.names == avatar.skeleton.names
+    assert np.allclose(back.skeleton.rest_translation, avatar.skeleton.rest_translation, atol=1e-6)
+    assert np.abs(positions(back) - positions(expected)).max() < 1e-5
+    tips = {j.name: np.linalg.norm(j.end_sites[0]) for j in raw.joints if j.end_sites}
+    leaves = {avatar.skeleton.names[k] for k, kids in enumerate(avatar.skeleton.children) if not kids}
+    assert set(tips) == leaves
+    head = next(n for n in tips if "head" in n.lower())
+    assert 0.1 < tips[head] < 0.35, tips                                     # crown above the head joint
+    assert all(0.02 < t < 0.35 for t in tips.values()), tips
+    # Refused, with a reason: a format not offered, --onto for VRM Animation.
+    assert main(["motions", "export", "walk", str(tmp_path / "w.fbx")]) == 2
+    assert ".vrma (VRM Animation) or .bvh" in capsys.readouterr().err
+    assert main(["motions", "export", "walk", str(tmp_path / "w.vrma"), "--onto", str(glb)]) == 2
+    assert "--onto applies to .bvh" in capsys.readouterr().err
+    assert not (tmp_path / "w.fbx").exists() and not (tmp_path / "w.vrma").exists()
