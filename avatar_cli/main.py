@@ -723,7 +723,8 @@ def cmd_crowd(args) -> int:
     motions = _crowd_motions(args.motion or (), args.motions_dir)
     out = crowd(library=args.library, count=args.count, seed=args.seed, window=args.window,
                 record=args.record, frames=args.frames, size=args.size, captures=args.captures,
-                gltf=tuple(args.gltf or ()), motions=motions, skinning=_skinning(args), scene=args.scene)
+                gltf=tuple(args.gltf or ()), motions=motions, skinning=_skinning(args), scene=args.scene,
+                groups=args.groups)
     _report_run(f"crowd of {out.get('count')} characters ({out.get('kinds')} avatars from "
                 f"{out.get('source')})", out)
     return 0
@@ -1006,6 +1007,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "$AVATAR_MOTIONS or ./avatar-motions)")
     s.add_argument("--scene", help="a scene file (JSON): obstacles (circles, boxes), waypoints, bounds; "
                                    "the crowd walks between the waypoints around the obstacles")
+    s.add_argument("--groups", type=float, metavar="SHARE",
+                   help="share of the people walking in groups of 2-4 (together, abreast, talking; "
+                        "default 0.5; 0: everyone alone)")
     s.set_defaults(func=cmd_crowd)
 
     bench = sub.add_parser("bench", help="benchmarks")

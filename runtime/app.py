@@ -24,7 +24,7 @@ from .camera import Camera, OrbitControls
 from .gl import GLContext, NoDisplayError, RenderError
 from .population import Population, load_gltf_kind, make_kind, mannequin_avatar, motion_set
 from .renderer import FrameTimer, Renderer, RenderSettings
-from .scene import CrowdScene, SceneSettings
+from .scene import CrowdScene, SceneError, SceneSettings
 from .skinning import instance_matrices
 
 VIDEO_SUFFIXES = {".mp4", ".mkv", ".mov", ".avi"}
@@ -272,14 +272,16 @@ def _with_layout(settings: SceneSettings, scene) -> SceneSettings:
 def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, record=None,
           frames: int | None = None, size=(640, 480), captures: str = "latest", gltf=(),
           fps: float = 30.0, settings: SceneSettings | None = None, ground=None, motions=None,
-          skinning: str = "linear", scene=None) -> dict:
+          skinning: str = "linear", scene=None, groups: float | None = None) -> dict:
     """A crowd walking, running and jumping and looking at a moving target (see
     :class:`runtime.scene.CrowdScene`). library: a library folder (None: the default
     library; without one, built-in mannequins). gltf: rigged glTF files whose
     characters join the crowd. motions: {slot: Clip} replacing clips of the default
     set (:func:`runtime.population.motion_set`). skinning: :attr:`RenderSettings.skinning`.
     scene: a scene file (obstacles, waypoints, bounds: :func:`runtime.navigation.read_scene`)
-    or a :class:`runtime.navigation.SceneLayout`. Returns a summary dict."""
+    or a :class:`runtime.navigation.SceneLayout`. groups: share of the people walking in
+    groups (:attr:`SceneSettings.group_fraction`; None: the settings'). Returns a summary
+    dict."""
     size = parse_size(size)
     render_settings = RenderSettings(skinning=skinning)
     if count < 1:
@@ -287,6 +289,13 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
     if not window and record is None and frames is None:
         frames = 90
     settings = _with_layout(settings or SceneSettings(), scene)
+    if groups is not None:
+        from dataclasses import replace
+
+        try:
+            settings = replace(settings, group_fraction=float(groups))
+        except SceneError as exc:
+            raise AppError(f"--groups {groups}: {exc}") from None
     orbit = None
     # The context first: without a display this fails before anything is loaded.
     with _context(size, window, "rapid-avatar crowd") as gl, Renderer(gl, render_settings) as r:
@@ -296,7 +305,8 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
         layout = settings.layout
         where = "" if layout is None else \
             f" among {layout.obstacles.count} obstacles, {len(world.navigation.waypoints)} waypoints"
-        print(f"crowd: {pop.count} characters of {len(pop.kinds)} avatars from {source}{where}",
+        together = f", {world.crowd.group_count} groups" if world.crowd.group_count else ""
+        print(f"crowd: {pop.count} characters of {len(pop.kinds)} avatars from {source}{where}{together}",
               file=sys.stderr)
         world.attach(r)
         upd = []
@@ -325,7 +335,7 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
         out = _loop(gl, frames, record, fps, step)
     obstacles = world.navigation.obstacles if world.navigation is not None else None
     out.update(count=pop.count, kinds=len(pop.kinds), source=source, obstacles=obstacles,
-               goals_reached=int(world.crowd.goals_reached.sum()),
+               goals_reached=int(world.crowd.goals_reached.sum()), groups=world.crowd.group_count,
                update_ms=statistics.median(upd) if upd else 0.0, camera=last.get("camera"),
                positions=world.origin.copy() if hasattr(world, "origin") else None)
     return out

@@ -70,6 +70,9 @@ class SteeringSettings:
         replanned every 1 s 635 and 0.25, every 2 s 620 and 2.5, every 4 s 596 and 2.
         It costs about 3.5 ms a frame at 30 fps for 16 waypoints on a 92 m square
         (benchmarks/bench_navigation.py).
+    group_spacing: metres between neighbours of a group walking abreast.
+    group_strength: m/s of pull per metre a group member is from its place in the
+        group's line (0: members share goals and pace but keep no formation).
     """
 
     bounds: tuple | None = (-20.0, -20.0, 20.0, 20.0)
@@ -88,6 +91,8 @@ class SteeringSettings:
     waypoint_radius: float = 2.0
     pass_right: float = 0.3
     replan_interval: float = 2.0
+    group_spacing: float = 0.8
+    group_strength: float = 1.0
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -98,6 +103,8 @@ class SteeringSettings:
             raise CrowdError("max_neighbours must be >= 1 and projection_iterations >= 0")
         if not self.replan_interval >= 0:
             raise CrowdError(f"replan_interval {self.replan_interval}: expected seconds >= 0")
+        if not (self.group_spacing > 0 and self.group_strength >= 0):
+            raise CrowdError("group_spacing must be > 0 and group_strength >= 0")
 
 
 class Crowd:
@@ -108,10 +115,18 @@ class Crowd:
     navigation: a :class:`runtime.navigation.Navigation` (obstacles, waypoint flow
     fields): goals are then its waypoints (``goal`` is ignored), each agent heading to
     ``waypoint`` (N,).
+    group: (N,) int, the group each agent walks in (friends, a family; -1: alone).
+    A group shares its goals (when one member arrives, all go on to the next together,
+    and stand at a waypoint as long), walks at its slowest member's pace, and keeps
+    together abreast: each member is pulled towards its place in a line across the
+    group's way, ``group_spacing`` apart, in the left-to-right order they stand in
+    (Moussaïd et al. 2010 observed up to 70 % of pedestrians walking in groups, abreast
+    where there is room).
     """
 
     def __init__(self, position, radius=0.3, desired_speed=1.3, goal=None,
-                 settings: SteeringSettings = SteeringSettings(), seed: int = 0, navigation=None):
+                 settings: SteeringSettings = SteeringSettings(), seed: int = 0, navigation=None,
+                 group=None):
         p = np.array(position, np.float64)
         if p.ndim != 2 or p.shape[1] != 2:
             raise CrowdError(f"position: expected (N, 2) x, z, got {p.shape}")
@@ -137,15 +152,100 @@ class Crowd:
         self.dwell_left = np.zeros(n)
         self.heading = np.zeros(n)
         self._replan_clock, self._replan_next, self._measured_ago = 0.0, 0, math.inf
-        #: (N, 2) velocity averaged over the last seconds (``flow_time``), as replanning
-        #: wants the crowd's progress, not the jostle of a jam
+        #: (N, 2) velocity averaged over about the last 2 s, as replanning wants the
+        #: crowd's progress, not the jostle of a jam
         self.mean_velocity = np.zeros((n, 2))
+        self._set_groups(group)
         #: neighbour search: "numba" (compiled grid) or "kdtree" (scipy)
         self.backend = "numba"
 
     @property
     def count(self) -> int:
         return len(self.position)
+
+    def _set_groups(self, group) -> None:
+        """Group ids as given, renumbered 0..G-1 over the groups of two or more (a
+        group of one walks alone); members start with their first member's goal."""
+        n = self.count
+        g = np.full(n, -1, np.int64) if group is None else np.asarray(group)
+        if g.shape != (n,) or not np.issubdtype(g.dtype, np.integer):
+            raise CrowdError(f"group: expected ({n},) integer group ids (-1: alone), got {g.shape} {g.dtype}")
+        g = np.where(g < 0, -1, g).astype(np.int64)
+        member = np.flatnonzero(g >= 0)
+        ids, inverse, counts = np.unique(g[member], return_inverse=True, return_counts=True)
+        keep = counts[inverse] >= 2
+        renumber = np.full(len(ids), -1, np.int64)
+        renumber[counts >= 2] = np.arange(int((counts >= 2).sum()))
+        out = np.full(n, -1, np.int64)
+        out[member[keep]] = renumber[inverse[keep]]
+        #: (N,) group of each agent, 0..group_count-1, -1 alone
+        self.group = out
+        self.group_count = int((counts >= 2).sum())
+        self._members = np.flatnonzero(out >= 0)
+        if self.group_count:
+            self._share_goals(np.ones(n, bool))
+
+    def _share_goals(self, which: np.ndarray) -> None:
+        """For each group with a member in ``which`` (N,) bool, give every member the
+        goal, waypoint and time left standing of the first such member."""
+        if not self.group_count:
+            return
+        idx = self._members
+        g = self.group[idx]
+        lead = np.full(self.group_count, -1, np.int64)
+        chosen = idx[which[idx]][::-1]                   # reversed: the first one written last
+        lead[self.group[chosen]] = chosen
+        take = lead[g] >= 0
+        k, src = idx[take], lead[g[take]]
+        self.goal[k] = self.goal[src]
+        self.dwell_left[k] = self.dwell_left[src]
+        if self.waypoint is not None:
+            self.waypoint[k] = self.waypoint[src]
+
+    def _group_pace(self, speed: np.ndarray) -> np.ndarray:
+        """``speed`` (N,) with every group member's replaced by the group's slowest."""
+        if not self.group_count:
+            return speed
+        idx = self._members
+        slowest = np.full(self.group_count, np.inf)
+        np.minimum.at(slowest, self.group[idx], speed[idx])
+        out = speed.copy()
+        out[idx] = slowest[self.group[idx]]
+        return out
+
+    def _keep_together(self, way: np.ndarray) -> np.ndarray:
+        """(N, 2) pull (m/s) of each group member towards its place in its group's line
+        abreast: across the group's mean way (``way``, (N, 2) unit directions to the
+        goals), centred on the members' centroid, ``group_spacing`` apart, ordered as
+        the members stand from left to right; zero for agents walking alone."""
+        s = self.settings
+        out = np.zeros((self.count, 2))
+        if not self.group_count or s.group_strength <= 0:
+            return out
+        idx = self._members
+        g = self.group[idx]
+        p = self.position[idx]
+        size = np.bincount(g, minlength=self.group_count).astype(np.float64)
+        cx = np.bincount(g, p[:, 0], self.group_count) / size
+        cz = np.bincount(g, p[:, 1], self.group_count) / size
+        hx = np.bincount(g, way[idx, 0], self.group_count)
+        hz = np.bincount(g, way[idx, 1], self.group_count)
+        norm = np.hypot(hx, hz)
+        still = norm < 1e-6                              # standing, or ways that cancel
+        hx = np.where(still, 0.0, hx / np.maximum(norm, 1e-12))
+        hz = np.where(still, 1.0, hz / np.maximum(norm, 1e-12))
+        rx, rz = -hz[g], hx[g]                           # the group's right (as pass_right's)
+        across = (p[:, 0] - cx[g]) * rx + (p[:, 1] - cz[g]) * rz
+        order = np.lexsort((across, g))
+        start = np.concatenate([[0], np.cumsum(size[:-1])]).astype(np.int64)
+        rank = np.empty(len(idx), np.int64)
+        rank[order] = np.arange(len(idx)) - start[g[order]]
+        offset = (rank - 0.5 * (size[g] - 1.0)) * s.group_spacing
+        pull = np.stack([cx[g] + rx * offset - p[:, 0], cz[g] + rz * offset - p[:, 1]], 1) * s.group_strength
+        top = 0.8 * self.desired_speed[idx]
+        mag = np.hypot(pull[:, 0], pull[:, 1])
+        out[idx] = pull * np.minimum(1.0, top / np.maximum(mag, 1e-9))[:, None]
+        return out
 
     def random_points(self, k: int) -> np.ndarray:
         """(k, 2) uniform points inside the bounds (a 40 m square when unbounded)."""
@@ -192,8 +292,8 @@ class Crowd:
         p, v = self.position, self.velocity
         # goal seeking (new goals for agents that arrived)
         dist, way = self._way_to_goals(dt)
-        speed = self.desired_speed * np.minimum(1.0, dist / s.arrive_distance)
-        want = way * speed[:, None]
+        speed = self._group_pace(self.desired_speed) * np.minimum(1.0, dist / s.arrive_distance)
+        want = way * speed[:, None] + self._keep_together(way)
         # wandering
         self.wander += self.rng.normal(0.0, s.wander_rate * np.sqrt(max(dt, 1e-9)), n)
         self.wander = np.clip(self.wander, -1.2, 1.2)
@@ -256,6 +356,18 @@ class Crowd:
         norm = np.hypot(want[:, 0], want[:, 1])
         return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
 
+    def _with_groups(self, which: np.ndarray) -> np.ndarray:
+        """``which`` (N,) bool widened to whole groups, whose members then share the
+        goal the first of them in ``which`` got (:meth:`_share_goals`)."""
+        if not self.group_count or not np.any(which[self._members]):
+            return which
+        self._share_goals(which)
+        hit = np.zeros(self.group_count, bool)
+        hit[self.group[self._members[which[self._members]]]] = True
+        out = which.copy()
+        out[self._members] |= hit[self.group[self._members]]
+        return out
+
     def _next_waypoint(self, which: np.ndarray, k: int) -> None:
         """Send the agents ``which`` (bool) on to another waypoint, drawn at random."""
         if np.any(which):
@@ -302,6 +414,7 @@ class Crowd:
             arrived = dist < s.goal_radius
             if np.any(arrived):
                 self.goal[arrived] = self.random_points(int(arrived.sum()))
+                arrived = self._with_groups(arrived)
                 self.goals_reached[arrived] += 1
                 to_goal = self.goal - p
                 dist = np.hypot(to_goal[:, 0], to_goal[:, 1])
@@ -314,14 +427,16 @@ class Crowd:
             self.dwell_left[standing] -= dt
             done = standing & (self.dwell_left <= 0)
             self._next_waypoint(done, k)
+            self._with_groups(done)
         dist, way = nav.sample(p, self.waypoint)
         arrived = (dist < max(s.waypoint_radius, s.goal_radius)) & (self.dwell_left <= 0)
         if np.any(arrived):
-            self.goals_reached[arrived] += 1
             lo, hi = nav.dwell[self.waypoint[arrived]].T
             stay = self.rng.uniform(lo, hi)
             self.dwell_left[arrived] = stay
             self._next_waypoint(arrived & (self.dwell_left <= 0), k)
+            arrived = self._with_groups(arrived)
+            self.goals_reached[arrived] += 1
             dist, way = nav.sample(p, self.waypoint)
         standing = self.dwell_left > 0
         if np.any(standing):

@@ -191,7 +191,12 @@ class SceneSettings:
     layout: static obstacles, waypoints and bounds (:class:`runtime.navigation.SceneLayout`,
     e.g. from a scene file): the crowd walks from waypoint to waypoint around the
     obstacles (flow fields on a ``nav_cell``-metre grid), which are drawn as boxes and
-    columns; None: an open square, random goals.
+    columns; None: an open square, random goals. group_fraction: share of the people
+    who walk in groups (friends, families: shared goals and pace, abreast; see
+    :class:`runtime.crowd.Crowd`), of 2, 3 or 4 with the chances ``group_sizes``; they
+    start together and walk rather than run. A member not looking at the target turns
+    to the next member's face (``face_height`` above the ground) about half the time,
+    in spells of about pi / ``chat_rate`` seconds, as people talking while they walk do.
     """
 
     near_count: int = 200
@@ -211,6 +216,17 @@ class SceneSettings:
     target: MovingTarget | None = field(default_factory=MovingTarget)
     layout: SceneLayout | None = None
     nav_cell: float = 0.5
+    group_fraction: float = 0.5
+    group_sizes: tuple = (0.6, 0.3, 0.1)
+    chat_rate: float = 0.6
+    face_height: float = 1.55
+
+    def __post_init__(self):
+        sizes = np.asarray(self.group_sizes, np.float64)
+        if not 0 <= self.group_fraction <= 1:
+            raise SceneError(f"group_fraction {self.group_fraction}: expected a share in [0, 1]")
+        if sizes.shape != (3,) or np.any(sizes < 0) or not sizes.sum() > 0:
+            raise SceneError(f"group_sizes {self.group_sizes}: expected 3 chances (groups of 2, 3, 4) >= 0")
 
 
 class CrowdScene:
@@ -246,16 +262,18 @@ class CrowdScene:
             except NavigationError as exc:
                 raise SceneError(str(exc)) from None
         pos = self._spawn(rng, n, steer.bounds or bounds, navigation, settings.radius)
+        group = self._groups(rng, n, settings.group_fraction, settings.group_sizes)
+        pos = self._together(rng, pos, group, navigation, settings.radius, steer.bounds)
         kinds = population.kinds
         kind_of = population.kind_of
         self.kind_of = kind_of
-        self.runner = rng.random(n) < settings.run_fraction
+        self.runner = (rng.random(n) < settings.run_fraction) & (group < 0)
         walk = np.array([k.clips.speeds[0] for k in kinds])[kind_of]
         run = np.array([k.clips.speeds[1] for k in kinds])[kind_of]
         self._walk, self._run = walk, run
         self.factor = rng.uniform(0.8, 1.45, n)
         self.crowd = Crowd(pos, settings.radius, self._desired(), settings=steer, seed=seed + 1,
-                           navigation=navigation)
+                           navigation=navigation, group=group)
         self.navigation = navigation
         for _ in range(4):
             self.crowd.resolve_overlaps()
@@ -264,6 +282,11 @@ class CrowdScene:
         self.crowd.position = self.loco.position          # one array, shared
         self.feet = FootPlanter(n, settings.footplant)
         self.gaze = GazeController(n)
+        #: (N,) the group member each character looks at when it turns to talk (-1: alone)
+        self.partner = self._partners(group)
+        self._chat_phase = rng.uniform(0.0, 2 * np.pi, n)
+        #: (N, 3) world point each character looked at last frame, (N,) with what weight
+        self.look_at, self.look_weight = np.zeros((n, 3)), np.zeros(n)
         self.rigs = [GazeRig(k.clips.skeleton) for k in kinds]
         self.fks = [FastFK(k.clips.skeleton) for k in kinds]
         self.ranges = population.ranges()
@@ -297,6 +320,75 @@ class CrowdScene:
             pos[bad] = draw(len(bad))
         raise SceneError(f"the obstacles leave no room to place {n} characters")
 
+    @staticmethod
+    def _groups(rng, n: int, fraction: float, sizes) -> np.ndarray:
+        """(n,) group ids (-1: alone): about ``fraction`` of the n people, drawn at
+        random (the population's arrays are ordered by avatar: neighbours would be
+        twins), in groups of 2, 3 or 4 with the chances ``sizes``."""
+        group = np.full(n, -1, np.int64)
+        chance = np.asarray(sizes, np.float64) / np.sum(sizes)
+        want = int(round(fraction * n))
+        k = rng.choice([2, 3, 4], size=max(want // 2, 1), p=chance)
+        k = k[np.cumsum(k) <= want]
+        who = rng.permutation(n)[:int(k.sum())]
+        group[who] = np.repeat(np.arange(len(k)), k)
+        return group
+
+    @staticmethod
+    def _partners(group: np.ndarray) -> np.ndarray:
+        """(N,) for each group member the next member of its group (round: the last
+        looks at the first), -1 for those alone."""
+        out = np.full(len(group), -1, np.int64)
+        member = np.flatnonzero(group >= 0)
+        if len(member):
+            member = member[np.argsort(group[member], kind="stable")]
+            g = group[member]
+            start = np.searchsorted(g, g)
+            end = np.searchsorted(g, g, side="right")
+            at = np.arange(len(member))
+            out[member] = member[np.where(at + 1 < end, at + 1, start)]
+        return out
+
+    def _looks(self, target) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) world points to look at and (N,) weights: the moving target for those
+        within ``look_distance`` of it; otherwise a group member turns to its partner's
+        face about half the time (a few seconds at a time: talking as they walk)."""
+        s = self.settings
+        n = self.count
+        look, weight = np.zeros((n, 3)), np.zeros(n)
+        if target is not None:
+            look[:] = target
+            weight[:] = np.linalg.norm(target[None] - self.origin, axis=1) < s.look_distance
+        chat = (self.partner >= 0) & (weight == 0) & (np.sin(s.chat_rate * self.time + self._chat_phase) > 0)
+        if np.any(chat):
+            look[chat] = self.origin[self.partner[chat]] + np.array([0.0, s.face_height, 0.0])
+            weight[chat] = 1.0
+        return look, weight
+
+    @staticmethod
+    def _together(rng, pos: np.ndarray, group: np.ndarray, navigation, radius: float, bounds) -> np.ndarray:
+        """``pos`` with each group's members placed in a line beside its first member
+        (0.8 m apart, a little jitter); a place in an obstacle or outside the bounds
+        keeps the member's own start (it walks over to its group)."""
+        out = pos.copy()
+        member = np.flatnonzero(group >= 0)
+        if not len(member):
+            return out
+        member = member[np.argsort(group[member], kind="stable")]
+        g = group[member]
+        start = np.searchsorted(g, g)                    # where each member's group begins
+        rank = np.arange(len(member)) - start
+        place = pos[member[start]] + np.stack([0.8 * rank, np.zeros(len(member))], 1)
+        place += rng.normal(0.0, 0.05, place.shape)
+        ok = rank > 0
+        if bounds is not None:
+            b = np.asarray(bounds, np.float64)
+            ok &= np.all((place > b[:2] + 1.0) & (place < b[2:] - 1.0), axis=1)
+        if navigation is not None and navigation.obstacles.count:
+            ok &= navigation.obstacles.signed_distance(place)[0] > radius + 0.1
+        out[member[ok]] = place[ok]
+        return out
+
     @property
     def count(self) -> int:
         return self.population.count
@@ -321,7 +413,7 @@ class CrowdScene:
         self.feet.step()
         # behaviour changes: walkers <-> runners, jumps
         if s.change_rate > 0:
-            flip = self.rng.random(n) < s.change_rate * dt
+            flip = (self.rng.random(n) < s.change_rate * dt) & (crowd.group < 0)     # groups walk
             if np.any(flip):
                 self.runner ^= flip
                 crowd.desired_speed = self._desired()
@@ -355,6 +447,9 @@ class CrowdScene:
         self.origin = np.stack([pos[:, 0], gy, pos[:, 1]], axis=1)
         target = s.target.position(self.time) if s.target is not None else None
         self.target_position = target
+        look, look_weight = self._looks(target) if s.gaze else (self.look_at, np.zeros(n))
+        self.look_at, self.look_weight = look, look_weight
+        looking = bool(look_weight.any())
         weights = loco.weights()
         jumping = loco.jump_time >= 0
         for key in ("sample", "ik", "gaze", "fk", "bones", "far"):
@@ -384,10 +479,9 @@ class CrowdScene:
                 tc = time.perf_counter()
                 tm["ik"] += tc - tb
                 if s.gaze:
-                    if target is not None:
-                        tw = yaw_rotate(-loco.heading[ni], target[None] - self.origin[ni])
-                        dist = np.linalg.norm(target[None] - self.origin[ni], axis=1)
-                        gw = (dist < s.look_distance).astype(np.float64)
+                    if looking:
+                        tw = yaw_rotate(-loco.heading[ni], look[ni] - self.origin[ni])
+                        gw = look_weight[ni]
                     else:
                         tw, gw = None, None
                     rot = self.gaze.solve(self.rigs[ki], ni, rot, root, tw, dt, gw)

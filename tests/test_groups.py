@@ -1,0 +1,183 @@
+"""Groups in a crowd (friends, families): they keep together abreast (their spread and
+the angle of a pair to its way, against the same groups without formation in the same
+run), walk at their slowest member's pace, share waypoints and stand at them together;
+a crowd scene makes groups of mixed avatars who start together, walk, and turn to talk."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from motions.defaults import default_clips
+from runtime.animation import LocomotionClips
+from runtime.crowd import Crowd, CrowdError, SteeringSettings
+from runtime.locomotion import Locomotion
+from runtime.navigation import Navigation, Obstacles
+
+RADIUS = 0.28
+
+
+@pytest.fixture(scope="module")
+def clips():
+    return LocomotionClips(default_clips(progress=False))
+
+
+def _run(clips, crowd, seconds, each=None, dt=1 / 30):
+    n = crowd.count
+    loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position,
+                      np.random.default_rng(0).uniform(-np.pi, np.pi, n))
+    crowd.position = loco.position
+    worst = 0.0
+    for f in range(int(seconds / dt)):
+        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+        crowd.resolve_overlaps()
+        o = crowd.overlaps()
+        worst = max(worst, float(o.max()) if len(o) else 0.0)
+        if each is not None:
+            each(f, crowd)
+    return worst
+
+
+def test_groups_keep_together_abreast(clips):
+    # 21 groups (12 pairs, 6 threes, 3 fours) and 46 people alone in a 30 m square,
+    # random goals, 60 s; the same groups with no formation (group_strength 0: shared
+    # goals and pace only) in the same run.
+    rng = np.random.default_rng(0)
+    sizes = [2] * 12 + [3] * 6 + [4] * 3
+    group = np.concatenate([np.full(k, i) for i, k in enumerate(sizes)] + [np.full(46, -1)])
+    n = len(group)
+    centre = rng.uniform(-12, 12, (len(sizes), 2))
+    start = np.where((group >= 0)[:, None], centre[np.maximum(group, 0)] + rng.normal(0, 0.6, (n, 2)),
+                     rng.uniform(-14, 14, (n, 2)))
+    speed = rng.uniform(1.0, 1.5, n)
+    member = group >= 0
+    pairs = [np.flatnonzero(group == i) for i in range(12)]
+    figures = {}
+    for strength in (0.0, 1.0):
+        crowd = Crowd(start.copy(), RADIUS, speed, seed=1, group=group,
+                      settings=SteeringSettings(bounds=(-15, -15, 15, 15), group_strength=strength))
+        spread, across = [], []
+
+        def measure(f, c, spread=spread, across=across):
+            if f < 150 or f % 10:
+                return
+            p, g = c.position[member], group[member]
+            size = np.bincount(g)
+            cx, cz = np.bincount(g, p[:, 0]) / size, np.bincount(g, p[:, 1]) / size
+            spread.append(np.hypot(p[:, 0] - cx[g], p[:, 1] - cz[g]))
+            for a, b in pairs:
+                d, v = c.position[b] - c.position[a], c.velocity[a] + c.velocity[b]
+                if np.hypot(*v) > 0.5:
+                    across.append(abs(d @ v) / np.hypot(*d) / np.hypot(*v))
+            for i in range(len(sizes)):                       # goals shared all along
+                assert len(np.unique(c.goal[group == i], axis=0)) == 1
+
+        worst = _run(clips, crowd, 60.0, measure)
+        sp = np.concatenate(spread)
+        figures[strength] = (float(np.median(sp)), float(np.percentile(sp, 95)), float(np.median(across)))
+        assert worst <= 0.10
+        for i in range(len(sizes)):                           # arrivals counted for the group
+            assert len(set(crowd.goals_reached[group == i])) == 1
+        assert crowd.goals_reached[member].mean() >= 2
+    print(f"\nmembers from their group's centre, median / p95 (m), and a pair's |cos| to its way: "
+          f"no formation {figures[0.0]}, abreast {figures[1.0]}")
+    assert figures[1.0][1] <= 1.6 and figures[1.0][1] <= 0.6 * figures[0.0][1]
+    assert figures[1.0][2] <= 0.5 < figures[0.0][2]          # side by side, not in file
+
+
+def test_a_group_walks_at_its_slowest_members_pace(clips):
+    # A pair wanting 1.0 and 1.6 m/s, and the same two alone, 30 m from their goal.
+    start = np.array([[0.0, -15.0], [0.8, -15.0]])
+    goal = np.array([[0.4, 40.0], [0.4, 40.0]])
+    travelled = {}
+    for name, group in (("pair", [0, 0]), ("alone", [-1, -1])):
+        crowd = Crowd(start.copy(), RADIUS, [1.0, 1.6], goal=goal.copy(), seed=0, group=np.array(group),
+                      settings=SteeringSettings(bounds=None, wander_strength=0.0))
+        _run(clips, crowd, 10.0)
+        travelled[name] = crowd.position[:, 1] - start[:, 1]
+        if name == "pair":
+            assert np.hypot(*(crowd.position[1] - crowd.position[0])) < 1.2
+    print(f"\nmetres walked in 10 s (wanting 1.0 and 1.6 m/s): {travelled}")
+    assert np.all(np.abs(travelled["pair"] - travelled["alone"][0]) < 0.15 * travelled["alone"][0])
+    assert travelled["alone"][1] > 1.3 * travelled["alone"][0]
+
+
+def test_a_group_stands_at_a_waypoint_together_and_walks_on_together(clips):
+    ob = Obstacles(circles=[(0.0, 0.0, 1.0, 2.0)])
+    nav = Navigation(ob, (-12, -12, 12, 12), [[-8.0, -8.0], [8.0, 8.0], [8.0, -8.0]], 0.5, RADIUS + 0.05,
+                     dwell=[[3, 6], [3, 6], [3, 6]])
+    group = np.repeat(np.arange(4), 3)
+    start = np.random.default_rng(2).uniform(-6, 6, (12, 2))
+    start[np.linalg.norm(start, axis=1) < 1.6] += 2.0
+    crowd = Crowd(start, RADIUS, 1.3, seed=4, navigation=nav, group=group,
+                  settings=SteeringSettings(bounds=(-12, -12, 12, 12)))
+    stood = np.zeros(12)
+
+    def check(f, c):
+        for i in range(4):
+            k = group == i
+            assert len(set(c.waypoint[k])) == 1 and len(set(np.round(c.dwell_left[k], 9))) == 1
+        stood[:] += (c.dwell_left > 0) / 30
+
+    _run(clips, crowd, 45.0, check)
+    print(f"\nwaypoints reached per group {crowd.goals_reached[::3].tolist()}, stood {stood[::3].round(1)} s")
+    assert np.all(crowd.goals_reached >= 2) and np.all(stood >= 3.0)
+
+
+def test_group_ids_are_checked_and_a_group_of_one_walks_alone():
+    with pytest.raises(CrowdError, match=r"group: expected \(3,\) integer"):
+        Crowd(np.zeros((3, 2)), group=np.array([0, 1]))
+    with pytest.raises(CrowdError, match="group"):
+        Crowd(np.zeros((3, 2)), group=np.array([0.0, 1.0, 1.0]))
+    crowd = Crowd(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]]), group=np.array([7, 3, 7, -5]))
+    assert crowd.group.tolist() == [0, -1, 0, -1] and crowd.group_count == 1
+    with pytest.raises(CrowdError, match="group_spacing"):
+        SteeringSettings(group_spacing=0.0)
+
+
+def test_a_crowd_scene_makes_groups_of_friends_who_talk():
+    from runtime.population import Population, mannequin_avatar
+    from runtime.scene import CrowdScene, SceneError, SceneSettings
+
+    pop = Population.from_avatars([mannequin_avatar(h) for h in (1.6, 1.7, 1.8, 1.9)], 400, seed=0)
+    scene = CrowdScene(pop, SceneSettings(near_count=400, target=None, run_fraction=0.3), seed=3)
+    g = scene.crowd.group
+    sizes = np.bincount(g[g >= 0])
+    print(f"\n{int((g >= 0).sum())} of 400 in groups; sizes {np.bincount(sizes).tolist()}")
+    assert abs(int((g >= 0).sum()) - 200) <= 4 and set(sizes) <= {2, 3, 4}
+    assert (sizes == 2).sum() > (sizes == 3).sum() > (sizes == 4).sum()
+    kinds = scene.kind_of
+    mixed = np.mean([len(set(kinds[g == i])) > 1 for i in range(len(sizes))])
+    assert mixed > 0.5                                      # not twins: avatars drawn at random
+    assert not scene.runner[g >= 0].any() and scene.runner[g < 0].mean() > 0.2
+    p = scene.crowd.position
+    for i in range(len(sizes)):
+        k = np.flatnonzero(g == i)
+        assert np.ptp(p[k], axis=0).max() < 4.0            # they start together
+    talked = np.zeros(400, bool)
+    for _ in range(90):
+        scene.update(1 / 30)
+        on = scene.look_weight > 0
+        talked |= on
+        partner = scene.partner[on]
+        assert np.all(partner >= 0)                        # no target: only group members look
+        assert np.allclose(scene.look_at[on], scene.origin[partner] + [0.0, 1.55, 0.0])
+    assert talked[g >= 0].mean() > 0.5 and not talked[g < 0].any()
+    with pytest.raises(SceneError, match="group_fraction"):
+        SceneSettings(group_fraction=1.5)
+    with pytest.raises(SceneError, match="group_sizes"):
+        SceneSettings(group_sizes=(1.0, -1.0, 0.0))
+
+
+def test_the_crowd_command_takes_the_share_in_groups(tmp_path, monkeypatch, capsys):
+    from avatar_cli.main import main
+    from runtime.app import crowd
+
+    monkeypatch.setenv("AVATAR_LIBRARY", str(tmp_path / "no-library"))
+    for share, expected in ((0.0, 0), (None, 6), (1.0, 10)):
+        out = crowd(count=40, frames=1, record=tmp_path / f"f{share}", size=(160, 128), groups=share)
+        print(share, out["groups"])
+        assert (out["groups"] == 0) if expected == 0 else (out["groups"] >= expected)
+    assert main(["crowd", "--count", "5", "--frames", "1", "--record", str(tmp_path / "b"), "--size", "160x128",
+                 "--groups", "2"]) == 2
+    assert "--groups 2.0: group_fraction 2.0: expected a share in [0, 1]" in capsys.readouterr().err
