@@ -147,14 +147,14 @@ def cmd_library_timeline(args) -> int:
     if args.plot:
         print(f"wrote plot {write_plot(report, args.plot)}", file=out)
     if args.html:
-        changes = _change_pictures(_library(args), report) if args.changes else None
+        changes = _change_pictures(_library(args), report, args.proportions) if args.changes else None
         print(f"wrote page {write_html(report, args.html, changes=changes)}", file=out)
     if args.csv:
         print(f"wrote table {write_csv(report, args.csv)}", file=out)
     return 0
 
 
-def _change_pictures(lib, report) -> dict:
+def _change_pictures(lib, report, proportions: bool = False) -> dict:
     """{(earlier, later capture id): PNG bytes} of each readable capture against the one
     before (``library timeline --html --changes``)."""
     import io
@@ -169,7 +169,7 @@ def _change_pictures(lib, report) -> dict:
     for before, after in zip(rows, rows[1:]):
         try:
             result = compare_shapes(lib.load((report.subject_id, before.capture)),
-                                    lib.load((report.subject_id, after.capture)))
+                                    lib.load((report.subject_id, after.capture)), proportions=proportions)
         except CompareError as exc:
             print(f"{after.capture} against {before.capture}: not compared ({exc})", file=sys.stderr)
             continue
@@ -194,16 +194,22 @@ def cmd_library_compare(args) -> int:
         if at == 0:
             raise ValueError(f"{args.subject}/{after.id} is the first capture: give --before")
         before = captures[at - 1]
-    result = compare_shapes(lib.load(before), lib.load(after))
+    result = compare_shapes(lib.load(before), lib.load(after), proportions=args.proportions)
     if args.json:
         _print_json({"subject": args.subject, "before": before.id, "after": after.id} | result.to_json())
     else:
-        print(f"{args.subject}: {after.id} against {before.id} (rigid fit on head, forearms, shins: "
+        scaled = " with the later bone lengths" if args.proportions else ""
+        print(f"{args.subject}: {after.id} against {before.id}{scaled} (rigid fit on head, forearms, shins: "
               f"{result.fit_rms_mm:.2f} mm rms); + where the later capture lies outside the earlier")
         print(f"  {'region':<22} {'area':>6} {'mean':>9} {'5 %':>9} {'95 %':>9}")
         for name, r in result.regions.items():
             print(f"  {name:<22} {100 * r['area_share']:5.1f}% {r['mean_mm']:+7.1f} mm "
                   f"{r['p05_mm']:+7.1f} mm {r['p95_mm']:+7.1f} mm")
+        h0, h1 = result.height_mm
+        print(f"  height {h0:.0f} -> {h1:.0f} mm ({h1 - h0:+.0f} mm); bone lengths (to the next joint):")
+        for name, b in result.bones.items():
+            print(f"    {name:<16} {b['before_mm']:6.0f} -> {b['after_mm']:6.0f} mm "
+                  f"({b['change_mm']:+5.0f} mm, {b['change_pct']:+5.1f} %)")
     if args.png:
         from PIL import Image
 
@@ -857,6 +863,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "units, then its change, for a spreadsheet")
     s.add_argument("--changes", action="store_true", help="with --html: a picture per capture of where "
                    "the body changed since the one before (as library compare --png)")
+    s.add_argument("--proportions", action="store_true", help="with --changes: each earlier body given the "
+                   "later one's bone lengths first (a growing child; as library compare --proportions)")
     s.add_argument("--trends", action="store_true", help="with --json: an object of the captures "
                    "and each measurement's trend (rate, 95%% interval, scatter)")
     s.set_defaults(func=cmd_library_timeline)
@@ -884,6 +892,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--after", help="the later capture's id (default the latest)")
     s.add_argument("--png", help="write the later capture coloured by the change (front, back)")
     s.add_argument("--limit", type=float, default=20.0, help="mm at which the colours saturate (default 20)")
+    s.add_argument("--proportions", action="store_true",
+                   help="give the earlier body the later one's bone lengths first (a growing child: the "
+                        "growth reads as bone lengths, the distances as girth)")
     s.set_defaults(func=cmd_library_compare)
     s = with_lib(lsub.add_parser("compress", help="store the captures added from now on compressed "
                                                   "(meshopt, lossless: about 0.4 of the size) or not"))

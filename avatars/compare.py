@@ -18,6 +18,14 @@ person stands a step further left. :func:`compare_shapes` therefore
    positive where the second lies outside the first (it grew there), negative where it
    lies inside (by the closest triangle's normal).
 
+A child grows: between two visits the bones are longer, and a plain comparison shows
+that as misfit along the limbs. With ``proportions=True`` the first capture is first
+given the second's bone lengths (and bone directions): each bone's segment of its
+T-posed surface is stretched along the bone to the second's length and set on the
+second's joints, blended by its own skinning weights, so that what is left to measure
+is girth. Either way :attr:`ShapeComparison.bones` lists each bone's length in both
+captures and the height of each (T-pose, floor to crown).
+
 Per region (head, torso, upper arms, forearms and hands, thighs, lower legs and feet;
 each vertex by the joint that weighs most on it) the report gives the area-weighted
 mean and the 5th and 95th percentiles. :func:`heat_colors` turns the distances into
@@ -51,6 +59,14 @@ REGIONS: dict[str, tuple[str, ...]] = {
 }
 #: The regions the rigid fit uses: those a change of weight barely moves.
 FIT_REGIONS = ("head", "forearms and hands", "lower legs and feet")
+#: Each bone's next joint along its chain: the bone's length is the distance between them.
+BONE_CHILD: dict[str, tuple[str, ...]] = {
+    "hips": ("spine",), "spine": ("chest",), "chest": ("upperChest", "neck"), "upperChest": ("neck",),
+    "neck": ("head",),
+    **{f"{side}{a}": (f"{side}{b}",) for side in ("left", "right") for a, b in (
+        ("Shoulder", "UpperArm"), ("UpperArm", "LowerArm"), ("LowerArm", "Hand"),
+        ("UpperLeg", "LowerLeg"), ("LowerLeg", "Foot"), ("Foot", "Toes"))},
+}
 
 
 class CompareError(ValueError):
@@ -66,7 +82,12 @@ class ShapeComparison:
     regions: {region: {"area_share", "mean_mm", "p05_mm", "p95_mm"}}, area-weighted.
     mean_mm: the area-weighted mean distance over the whole surface.
     fit_rms_mm: the rigid fit's residual (root mean square over the fitting regions).
-    before, after: both avatars in the T-pose, ``after`` aligned onto ``before``.
+    before, after: both avatars in the T-pose, ``after`` aligned onto ``before``
+        (``before`` with ``after``'s bone lengths when ``proportions``).
+    bones: {VRM bone: {"before_mm", "after_mm", "change_mm", "change_pct"}}: each bone's
+        length (to the next joint of its chain, :data:`BONE_CHILD`) in both captures.
+    height_mm: (before, after) floor to crown in the T-pose.
+    proportions: whether ``before`` was given ``after``'s bone lengths first.
     """
 
     distance: np.ndarray
@@ -76,9 +97,13 @@ class ShapeComparison:
     fit_rms_mm: float
     before: Avatar
     after: Avatar
+    bones: dict
+    height_mm: tuple
+    proportions: bool = False
 
     def to_json(self) -> dict:
-        return {"regions": self.regions, "fit_rms_mm": self.fit_rms_mm, "mean_mm": self.mean_mm}
+        return {"regions": self.regions, "fit_rms_mm": self.fit_rms_mm, "mean_mm": self.mean_mm,
+                "bones": self.bones, "height_mm": list(self.height_mm), "proportions": self.proportions}
 
 
 def _vertex_areas(avatar: Avatar) -> np.ndarray:
@@ -189,8 +214,119 @@ def _turned(avatar: Avatar, angle: float) -> Avatar:
     return Avatar(mesh, new_skel, dict(avatar.meta))
 
 
-def compare_shapes(before: Avatar, after: Avatar, iterations: int = 30, trim: float = 0.1) -> ShapeComparison:
-    """Where ``after``'s surface lies relative to ``before``'s (see the module doc)."""
+def _vrm_joints(avatar: Avatar) -> dict | None:
+    """{VRM bone: joint index} for every VRM bone the skeleton has (shoulders, feet
+    and toes too), or None when it is not humanoid."""
+    from motions.humanoid import REQUIRED_BONES
+    from motions.mapping import VRM_BONES, MappingError, humanoid_map
+
+    index = avatar.skeleton.index
+    if REQUIRED_BONES <= set(index):
+        return {b: index[b] for b in VRM_BONES if b in index}
+    try:
+        return {b: index[j] for b, j in humanoid_map(avatar.skeleton).items()}
+    except MappingError:
+        return None
+
+
+def _chains(a: Avatar, b: Avatar) -> tuple[dict, dict, dict]:
+    """The VRM bones of both ({name: joint}) and {bone: its chain's next bone} for the
+    bones both have with their next joint."""
+    ja, jb = _vrm_joints(a), _vrm_joints(b)
+    if ja is None or jb is None:
+        raise CompareError("the avatar's skeleton is not humanoid: its bones are unknown")
+    child = {}
+    for bone, nexts in BONE_CHILD.items():
+        if bone in ja and bone in jb:
+            nxt = next((c for c in nexts if c in ja and c in jb), None)
+            if nxt is not None:
+                child[bone] = nxt
+    return ja, jb, child
+
+
+def _bone_lengths(a: Avatar, b: Avatar) -> dict:
+    ja, jb, child = _chains(a, b)
+    pa, pb = a.skeleton.rest_positions, b.skeleton.rest_positions
+    out = {}
+    for bone, nxt in child.items():
+        la = float(np.linalg.norm(pa[ja[nxt]] - pa[ja[bone]])) * 1000
+        lb = float(np.linalg.norm(pb[jb[nxt]] - pb[jb[bone]])) * 1000
+        out[bone] = {"before_mm": la, "after_mm": lb, "change_mm": lb - la,
+                     "change_pct": 100.0 * (lb / la - 1.0) if la > 1e-6 else 0.0}
+    return out
+
+
+def _rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The smallest rotation (3, 3) taking unit vector ``u`` to unit vector ``v``."""
+    axis = np.cross(u, v)
+    s, c = float(np.linalg.norm(axis)), float(np.dot(u, v))
+    if s < 1e-12:
+        return np.eye(3)                               # parallel (bones never flip between captures)
+    k = axis / s
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+
+
+def with_proportions(a: Avatar, b: Avatar) -> Avatar:
+    """``a`` (T-posed) given ``b``'s (T-posed) bone lengths and directions: each joint's
+    affine map stretches its bone's segment along the bone to ``b``'s length, turns it
+    onto ``b``'s bone and sets it on ``b``'s joint (a bone with no next joint, such as
+    the head or a hand, is only moved and turned with its parent's turn; a joint that
+    is no VRM bone moves with its nearest mapped ancestor); vertices blend their joints'
+    maps by their weights (linear blend skinning). Girths are left as they were."""
+    from motions import Skeleton
+
+    ja, jb, child = _chains(a, b)
+    skel = a.skeleton
+    pa, pb = skel.rest_positions.astype(np.float64), b.skeleton.rest_positions.astype(np.float64)
+    name_of = {j: n for n, j in ja.items()}
+    maps = np.zeros((skel.joint_count, 3, 4))
+    turn = np.broadcast_to(np.eye(3), (skel.joint_count, 3, 3)).copy()
+    for j in range(skel.joint_count):                  # parents first
+        parent = int(skel.parents[j])
+        name = name_of.get(j)
+        if name is not None and name in jb:
+            if name in child:
+                da = pa[ja[child[name]]] - pa[j]
+                db = pb[jb[child[name]]] - pb[jb[name]]
+                la, lb = np.linalg.norm(da), np.linalg.norm(db)
+                u = da / max(la, 1e-12)
+                rot = _rotation_between(u, db / max(lb, 1e-12))
+                stretch = np.eye(3) + (lb / max(la, 1e-12) - 1.0) * np.outer(u, u)
+                turn[j] = rot
+            else:
+                rot = turn[parent] if parent >= 0 else np.eye(3)
+                stretch = np.eye(3)
+                turn[j] = rot
+            lin = rot @ stretch
+            maps[j, :, :3] = lin
+            maps[j, :, 3] = pb[jb[name]] - lin @ pa[j]
+        elif parent >= 0:
+            maps[j] = maps[parent]
+            turn[j] = turn[parent]
+        else:
+            maps[j, :, :3] = np.eye(3)
+    mesh = a.mesh
+    v = mesh.vertices.astype(np.float64)
+    blend = np.einsum("vk,vkij->vij", mesh.weights.astype(np.float64), maps[mesh.joints.astype(np.int64)])
+    moved = np.einsum("vij,vj->vi", blend[:, :, :3], v) + blend[:, :, 3]
+    joints = np.einsum("jik,jk->ji", maps[:, :, :3], pa) + maps[:, :, 3]
+    new_skel = Skeleton.from_positions(skel.names, skel.parents, joints)
+    new_mesh = replace(mesh, vertices=moved.astype(np.float32), normals=None,
+                       inverse_bind=np.linalg.inv(new_skel.rest_global).astype(np.float32))
+    return Avatar(new_mesh, new_skel, dict(a.meta))
+
+
+def _height(avatar: Avatar) -> float:
+    y = avatar.mesh.vertices[:, 1].astype(np.float64)
+    return float(y.max() - y.min()) * 1000
+
+
+def compare_shapes(before: Avatar, after: Avatar, iterations: int = 30, trim: float = 0.1,
+                   proportions: bool = False) -> ShapeComparison:
+    """Where ``after``'s surface lies relative to ``before``'s (see the module doc);
+    ``proportions``: give ``before`` ``after``'s bone lengths first (:func:`with_proportions`),
+    so that a child's growth reads as bone lengths and the map as girth."""
     from .vrm import VrmError, vrm_tpose
 
     # Turn the second to the first's heading first: the T-pose lays arms along X and
@@ -201,6 +337,10 @@ def compare_shapes(before: Avatar, after: Avatar, iterations: int = 30, trim: fl
         b = vrm_tpose(b0)[0]
     except (VrmError, ValueError) as exc:
         raise CompareError(f"cannot put both captures in the T-pose: {exc}") from None
+    bones = _bone_lengths(a, b)
+    height = (_height(a), _height(b))
+    if proportions:
+        a = with_proportions(a, b)
     va, vb = a.mesh.vertices.astype(np.float64), b.mesh.vertices.astype(np.float64)
     na = a.mesh.vertex_normals.astype(np.float64)
     tree = cKDTree(va)
@@ -227,7 +367,7 @@ def compare_shapes(before: Avatar, after: Avatar, iterations: int = 30, trim: fl
                          "mean_mm": float(np.average(d[k], weights=area[k]) * 1000),
                          "p05_mm": p05 * 1000, "p95_mm": p95 * 1000}
     mean_mm = float(np.average(d, weights=area) * 1000)
-    return ShapeComparison(d, region, regions, mean_mm, rms * 1000, a, b)
+    return ShapeComparison(d, region, regions, mean_mm, rms * 1000, a, b, bones, height, bool(proportions))
 
 
 def heat_colors(distance, limit: float = 0.02) -> np.ndarray:

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from avatar_cli.main import main as avatar
+from capture.people import CAST
 
 MARKER = ".rapid-avatar-demo"
 PEOPLE = ("ada", "ben", "cleo")
@@ -83,9 +84,13 @@ def main() -> int:
     print("\n== the library and each person's timeline")
     run("library", "list", "--library", library)
     for person in PEOPLE:
+        # cleo is a growing child: her earlier body is given the later bone lengths first,
+        # so that her growth reads as bone lengths and the picture as girth
+        growing = ("--proportions",) if CAST[person].growth else ()
         run("library", "timeline", person, "--library", library, "--plot", out / f"timeline-{person}.png",
-            "--html", out / f"timeline-{person}.html", "--changes")
-        run("library", "compare", person, "--library", library, "--png", out / f"change-{person}.png")
+            "--html", out / f"timeline-{person}.html", "--changes", *growing)
+        run("library", "compare", person, "--library", library, "--png", out / f"change-{person}.png",
+            *growing)
 
     print("\n== the crowd: everyone captured, every date, walking, running, jumping, looking at "
           "the moving target")

@@ -78,6 +78,43 @@ def test_weight_gained_between_visits_reads_the_same_with_the_riggers_rigs():
     assert ours["thighs"]["mean_mm"] > 1.0
 
 
+def test_a_childs_growth_reads_as_bone_lengths_and_the_girths_as_unchanged():
+    # A child of 1.30 m grown to 1.36 m, every length 4.6 % longer, girths as they were.
+    # Compared plainly, the longer limbs read as misfit; with the later proportions
+    # every bone reads 4.6 % longer and the limbs and torso within a millimetre of no
+    # change (the head grew as a whole, with the height: it reads the difference).
+    small = HumanShape(height=1.30)
+    girths = {k: v for k, v in small.resolved().items() if k.endswith("girth")}
+    shapes = [HumanShape(height=h, **girths) for h in (1.30, 1.36)]
+    subjects = [parametric_human(sh, MeshingSettings(voxel=0.012)) for sh in shapes]
+    exact = [s.to_avatar() for s in subjects]
+    plain = compare_shapes(*exact)
+    grown = compare_shapes(*exact, proportions=True)
+    limbs = ("torso", "upper arms", "forearms and hands", "thighs", "lower legs and feet")
+    print("\nplain:", {k: round(plain.regions[k]["mean_mm"], 2) for k in plain.regions},
+          "\nwith the later proportions:", {k: round(grown.regions[k]["mean_mm"], 2) for k in grown.regions})
+    assert abs(plain.regions["lower legs and feet"]["mean_mm"]) > 5.0
+    assert plain.regions["lower legs and feet"]["p95_mm"] > 20.0
+    for name in limbs:
+        assert abs(grown.regions[name]["mean_mm"]) < 1.0, (name, grown.regions[name])
+    assert grown.fit_rms_mm < 0.25 * plain.fit_rms_mm
+    assert set(grown.bones) >= {"hips", "spine", "neck", "leftUpperLeg", "leftLowerLeg", "leftFoot",
+                                "rightUpperArm", "rightLowerArm", "leftShoulder"}
+    for name, b in grown.bones.items():
+        assert abs(b["change_pct"] - 100 * (1.36 / 1.30 - 1)) < 0.05, (name, b)
+    assert abs(grown.height_mm[1] - grown.height_mm[0] - 60.0) < 1.0
+    # The rigger's own rigs: the same picture (its joints sit a centimetre off, so
+    # single bones read several mm either way; the height is the mesh's own).
+    ours = compare_shapes(*(rig_mesh(s.vertices, s.faces)[0] for s in subjects), proportions=True)
+    for name in limbs:
+        assert abs(ours.regions[name]["mean_mm"] - grown.regions[name]["mean_mm"]) < 1.0, (name, ours.regions[name])
+    assert abs(ours.height_mm[1] - ours.height_mm[0] - 60.0) < 2.0
+    leg = sum(ours.bones[b]["change_mm"] for b in ("leftUpperLeg", "leftLowerLeg"))
+    true_leg = sum(grown.bones[b]["change_mm"] for b in ("leftUpperLeg", "leftLowerLeg"))
+    print(f"leg (hip to ankle) longer by {leg:.1f} mm by the rigger's joints, {true_leg:.1f} mm truly")
+    assert abs(leg - true_leg) < 20.0
+
+
 def test_heat_colours_and_bad_input(body):
     c = heat_colors(np.array([-0.04, -0.01, 0.0, 0.01, 0.04]), limit=0.02)
     assert c.shape == (5, 4) and (c[:, 3] == 255).all()
@@ -111,6 +148,11 @@ def test_cli_compares_the_two_latest_captures(tmp_path, capsys):
     assert img.shape[1] > 2 * img.shape[0]                              # front, back, colour bar
     reddish = (img[..., 0] - img[..., 2] > 30).sum()
     assert reddish > 500                                                 # the grown torso, in red
+    assert main(["library", "compare", "ada", "--library", str(tmp_path / "lib"), "--proportions"]) == 0
+    text = capsys.readouterr().out
+    assert "with the later bone lengths" in text and "height" in text
+    assert any(line.split()[0] == "leftUpperLeg" and line.rstrip().endswith("%)") for line in text.splitlines()
+               if line.strip())
     assert main(["library", "compare", "ada", "--library", str(tmp_path / "lib"),
                  "--after", "2026-01-01T090000Z"]) == 2
     assert "first capture" in capsys.readouterr().err
