@@ -535,13 +535,21 @@ def cmd_motions_retarget(args) -> int:
     result = retarget_file(args.source, args.onto, args.out, scale=args.scale, up=args.up,
                            fps=args.fps, ik=not args.no_ik, store=_motion_store(args),
                            source_map=args.source_map, target_map=args.target_map,
-                           report=args.report)
-    for clip, rep in zip(result.clips, result.reports):
+                           report=args.report, arm_space=not args.no_arm_space)
+    for k, (clip, rep) in enumerate(zip(result.clips, result.reports)):
         before = "/".join(f"{x:.1f}" for x in rep.sliding_before_mm)
         after = "/".join(f"{x:.1f}" for x in rep.sliding_after_mm)
+        arms = ""
+        if result.arm_space is not None:
+            a = result.arm_space[k]
+            arms = (f"; arms in the torso (left/right) {a.before_mm[0]:.0f}/{a.before_mm[1]:.0f} mm deep, "
+                    f"{a.after_mm[0]:.0f}/{a.after_mm[1]:.0f} after raising them up to "
+                    f"{a.added_deg[0]:.1f}/{a.added_deg[1]:.1f} deg")
         print(f"{clip.name}: {clip.frame_count} frames; foot sliding (left/right) {before} mm "
               f"per frame before IK, {after} after; bone direction error "
-              f"{rep.direction_error_mean_deg:.2f} deg mean")
+              f"{rep.direction_error_mean_deg:.2f} deg mean{arms}")
+    if result.arm_space_note:
+        print(f"note: {result.arm_space_note}", file=sys.stderr)
     print(f"wrote {args.out} in {result.seconds:.2f} s" +
           (f"; report {args.report}" if args.report else ""))
     return 0
@@ -1084,6 +1092,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--onto", required=True, help="the rigged target character (.glb/.gltf)")
     s.add_argument("-o", "--out", required=True, help="output .glb/.gltf")
     s.add_argument("--no-ik", action="store_true", help="skip the foot-plant IK stage")
+    s.add_argument("--no-arm-space", action="store_true",
+                   help="keep the clip's arm swing as it is, even where the arms go into the torso")
     s.add_argument("--report", help="write a JSON report here")
     s.add_argument("--source-map", help="JSON {vrm_bone: joint} override for the source")
     s.add_argument("--target-map", help="JSON {vrm_bone: joint} override for the target")

@@ -65,23 +65,42 @@ def load_motion(source, *, scale: float = 1.0, up: str = "y", fps: float | None 
 
 @dataclass(frozen=True)
 class RetargetResult:
-    """Clips on the avatar's skeleton and what retargeting measured for each."""
+    """Clips on the avatar's skeleton and what retargeting measured for each.
+
+    arm_space: per clip, how deep the arms went into the torso before and after
+    :func:`avatars.armspace.arm_space` and the abduction it added (None: not applied;
+    ``arm_space_note`` then says why when it could not be)."""
 
     clips: list[Clip]
     reports: list[RetargetReport]
     seconds: float
+    arm_space: list | None = None
+    arm_space_note: str | None = None
 
     def to_json(self) -> dict:
-        return {"seconds": self.seconds,
-                "clips": [{"name": c.name, "frames": c.frame_count, "fps": c.fps,
-                           "duration_s": c.duration, **r.to_json()}
-                          for c, r in zip(self.clips, self.reports)]}
+        rows = []
+        for k, (c, r) in enumerate(zip(self.clips, self.reports)):
+            row = {"name": c.name, "frames": c.frame_count, "fps": c.fps, "duration_s": c.duration,
+                   **r.to_json()}
+            if self.arm_space is not None:
+                row["arm_space"] = self.arm_space[k].to_json()
+            rows.append(row)
+        out = {"seconds": self.seconds, "clips": rows}
+        if self.arm_space_note:
+            out["arm_space_note"] = self.arm_space_note
+        return out
 
 
 def retarget_onto(clips, avatar: Avatar, *, ik: bool = True, source_map=None,
-                  target_map=None, settings: RetargetSettings | None = None) -> RetargetResult:
+                  target_map=None, settings: RetargetSettings | None = None,
+                  arm_space: bool = True) -> RetargetResult:
     """Retarget each clip onto ``avatar.skeleton`` (maps: :func:`motions.humanoid_map`,
-    with optional override dicts or JSON files)."""
+    with optional override dicts or JSON files); ``arm_space``: then keep the arms out
+    of the avatar's torso (:func:`avatars.armspace.arm_space`; skipped, with a note,
+    for a mesh without a torso and arms to tell apart)."""
+    from .armspace import ArmSpaceError
+    from .armspace import arm_space as clear_arms
+
     t0 = time.perf_counter()
     target = humanoid_map(avatar.skeleton, target_map)
     out, reports = [], []
@@ -90,7 +109,13 @@ def retarget_onto(clips, avatar: Avatar, *, ik: bool = True, source_map=None,
         new, report = retarget(clip, avatar.skeleton, source, target, ik=ik, settings=settings)
         out.append(new)
         reports.append(report)
-    return RetargetResult(out, reports, time.perf_counter() - t0)
+    spaces, note = None, None
+    if arm_space and out:
+        try:
+            out, spaces = clear_arms(avatar, out)
+        except ArmSpaceError as exc:
+            note = f"arm space not applied: {exc}"
+    return RetargetResult(out, reports, time.perf_counter() - t0, spaces, note)
 
 
 def motion_set_onto(avatar: Avatar, clips: dict | None = None) -> tuple[list[Clip], dict]:
@@ -106,20 +131,25 @@ def motion_set_onto(avatar: Avatar, clips: dict | None = None) -> tuple[list[Cli
             "sliding_after_mm": [round(float(x), 3) for x in r.sliding_after_mm],
             "direction_error_max_deg": round(float(r.direction_error_max_deg), 3)}
         for k, c, r in zip(source, result.clips, result.reports)}}
+    for k, space in zip(source, result.arm_space or ()):
+        figures["clips"][k]["arm_space"] = space.to_json()
+    if result.arm_space_note:
+        figures["arm_space_note"] = result.arm_space_note
     return named, figures
 
 
 def retarget_file(source, onto, out, *, scale: float = 1.0, up: str = "y",
                   fps: float | None = None, ik: bool = True, store: MotionStore | None = None,
-                  source_map=None, target_map=None, report=None) -> RetargetResult:
+                  source_map=None, target_map=None, report=None, arm_space: bool = True) -> RetargetResult:
     """Write ``out`` (glTF/GLB): the mesh and skin of ``onto`` with ``source``'s motion
     retargeted onto it; optionally a JSON report (sliding before/after IK, bone-direction
-    error, timings)."""
+    error, arm space, timings)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", gltf.GltfWarning)
         avatar, _ = gltf.read(onto)
     clips = load_motion(source, scale=scale, up=up, fps=fps, store=store)
-    result = retarget_onto(clips, avatar, ik=ik, source_map=source_map, target_map=target_map)
+    result = retarget_onto(clips, avatar, ik=ik, source_map=source_map, target_map=target_map,
+                           arm_space=arm_space)
     gltf.write(out, avatar, result.clips)
     if report is not None:
         Path(report).write_text(json.dumps({"source": str(source), "onto": str(onto),

@@ -45,7 +45,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .avatar import Avatar
-from .measurements import humanoid_joints
+from .measurements import humanoid_joints, vrm_joints
 
 #: Body regions by the VRM bones whose joints weigh most on a vertex.
 REGIONS: dict[str, tuple[str, ...]] = {
@@ -214,25 +214,10 @@ def _turned(avatar: Avatar, angle: float) -> Avatar:
     return Avatar(mesh, new_skel, dict(avatar.meta))
 
 
-def _vrm_joints(avatar: Avatar) -> dict | None:
-    """{VRM bone: joint index} for every VRM bone the skeleton has (shoulders, feet
-    and toes too), or None when it is not humanoid."""
-    from motions.humanoid import REQUIRED_BONES
-    from motions.mapping import VRM_BONES, MappingError, humanoid_map
-
-    index = avatar.skeleton.index
-    if REQUIRED_BONES <= set(index):
-        return {b: index[b] for b in VRM_BONES if b in index}
-    try:
-        return {b: index[j] for b, j in humanoid_map(avatar.skeleton).items()}
-    except MappingError:
-        return None
-
-
 def _chains(a: Avatar, b: Avatar) -> tuple[dict, dict, dict]:
     """The VRM bones of both ({name: joint}) and {bone: its chain's next bone} for the
     bones both have with their next joint."""
-    ja, jb = _vrm_joints(a), _vrm_joints(b)
+    ja, jb = vrm_joints(a), vrm_joints(b)
     if ja is None or jb is None:
         raise CompareError("the avatar's skeleton is not humanoid: its bones are unknown")
     child = {}

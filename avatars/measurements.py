@@ -294,6 +294,21 @@ def horizontal_section(vertices: np.ndarray, faces: np.ndarray, y: float) -> Sec
     return _Slicer(v, np.asarray(faces, dtype=np.int64)).section(float(y))
 
 
+def vrm_joints(avatar: Avatar) -> dict[str, int] | None:
+    """{VRM bone: joint index} for every VRM bone the skeleton has (shoulders, feet
+    and toes too), or None when it is not humanoid."""
+    from motions.humanoid import REQUIRED_BONES
+    from motions.mapping import VRM_BONES, MappingError, humanoid_map
+
+    index = avatar.skeleton.index
+    if REQUIRED_BONES <= set(index):
+        return {b: index[b] for b in VRM_BONES if b in index}
+    try:
+        return {b: index[j] for b, j in humanoid_map(avatar.skeleton).items()}
+    except MappingError:
+        return None
+
+
 def humanoid_joints(avatar: Avatar) -> dict[str, int] | None:
     """{VRM bone: joint index} for the humanoid bones the skeleton has, or None when it is
     not humanoid (neither VRM-named nor mapped by :func:`motions.mapping.humanoid_map`)."""

@@ -142,11 +142,21 @@ def _clips_digest(clips: dict) -> str:
 def _code_digest() -> str:
     here = Path(__file__).resolve().parents[1] / "motions"
     h = hashlib.sha256(str(RETARGET_FORMAT).encode())
-    for mod in ("retarget.py", "mapping.py", "ik.py", "contacts.py", "kinematics.py"):
+    for mod in ("retarget.py", "mapping.py", "ik.py", "contacts.py", "kinematics.py",
+                "../avatars/armspace.py", "../avatars/animation.py"):
         p = here / mod
         if p.is_file():
             h.update(p.read_bytes())
     return h.hexdigest()[:16]
+
+
+def _mesh_digest(avatar: Avatar) -> str:
+    """The mesh's shape and skin: arm space keeps the arms out of this body's torso."""
+    m = avatar.mesh
+    h = hashlib.sha256()
+    for a in (m.vertices, m.faces, m.joints, m.weights):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
 
 
 class RetargetCache:
@@ -163,8 +173,9 @@ class RetargetCache:
         self.disk_hits = 0
 
     def key(self, avatar: Avatar, clips: dict) -> str:
-        return hashlib.sha256((_skeleton_digest(avatar.skeleton) + _clips_digest(clips) +
-                               _code_digest()).encode()).hexdigest()[:32]
+        digest = (_skeleton_digest(avatar.skeleton) + _mesh_digest(avatar) + _clips_digest(clips)
+                  + _code_digest())
+        return hashlib.sha256(digest.encode()).hexdigest()[:32]
 
     def get(self, avatar: Avatar, clips: dict, near: Path | None = None) -> dict:
         """{name: Clip on avatar.skeleton} for the clips {name: Clip}."""
