@@ -63,7 +63,7 @@ class _Torso:
     """The torso's signed distance on a grid in the bind pose, and the arm vertices to
     test (see the module doc)."""
 
-    def __init__(self, avatar: Avatar, cell: float, shoulder_zone: float, stride: int):
+    def __init__(self, avatar: Avatar, cell: float, shoulder_zone: float, samples: int | None):
         import open3d as o3d
 
         from .compare import vertex_regions
@@ -96,8 +96,25 @@ class _Torso:
         far = np.linalg.norm(v[:, None] - shoulders[None], axis=2).min(axis=1) > shoulder_zone
         self.verts = []
         for k in range(2):
-            own = (w * below[k][mesh.joints]).sum(axis=1) >= 0.95
-            self.verts.append(np.flatnonzero(own & far)[::stride])
+            own = np.flatnonzero(((w * below[k][mesh.joints]).sum(axis=1) >= 0.95) & far)
+            step = 1 if samples is None else max(1, len(own) // samples)
+            self.verts.append(own[::step])
+        # Skinning each side's vertices, all frames at once: each joint's weighted share of
+        # the vertices it moves; and the torso joint nearest each vertex in the bind pose,
+        # whose inverse carries it back there (an arm keeps its height along the torso).
+        rest = skel.rest_positions[self.torso_joints]
+        self._skin, self._back = [], []
+        for idx in self.verts:
+            vh = np.concatenate([v[idx], np.ones((len(idx), 1))], 1)
+            jt, wt = mesh.joints[idx].astype(np.intp), w[idx]
+            shares = []
+            for joint in np.unique(jt[wt > 0]):
+                share = (wt * (jt == joint)).sum(axis=1)
+                on = np.flatnonzero(share > 0)
+                shares.append((int(joint), on, share[on, None] * vh[on]))
+            self._skin.append(shares)
+            nearest = np.argmin(((v[idx][:, None] - rest[None]) ** 2).sum(-1), axis=1)
+            self._back.append([(i, np.flatnonzero(nearest == i)) for i in range(len(rest))])
         # the grid over the torso (and a margin an arm may reach into)
         tv = v[np.unique(f[torso_face])]
         lo, hi = tv.min(0) - 0.05, tv.max(0) + 0.05
@@ -137,21 +154,14 @@ class _Torso:
             idx = self.verts[k]
             if not len(idx):
                 continue
-            v = np.concatenate([self.mesh.vertices[idx].astype(np.float64), np.ones((len(idx), 1))], 1)
-            jt = self.mesh.joints[idx].astype(np.intp)
-            wt = self.mesh.weights[idx].astype(np.float64)
             p = np.zeros((t_count, len(idx), 3))
-            for joint in np.unique(jt[wt > 0]):          # linear blend skinning: each joint's share
-                w = (wt * (jt == joint)).sum(axis=1)
-                on = np.flatnonzero(w > 0)
-                p[:, on] += (w[on, None] * v[on]) @ bones[:, joint, :3, :].transpose(0, 2, 1)
-            joint_at = g[:, self.torso_joints][..., :3, 3]                                     # (T, K, 3)
-            near = np.argmin(((p[:, :, None] - joint_at[:, None]) ** 2).sum(-1), axis=2)     # (T, V)
+            for joint, on, share in self._skin[k]:        # linear blend skinning
+                p[:, on] += share @ bones[:, joint, :3, :].transpose(0, 2, 1)
             q = np.empty_like(p)
-            for i in range(len(self.torso_joints)):       # into the bind pose by the nearest torso joint
-                inv = inv_torso[:, i, :3, :]                                                 # (T, 3, 4)
-                q_i = p @ inv[..., :3].transpose(0, 2, 1) + inv[:, None, :, 3]
-                q = np.where((near == i)[..., None], q_i, q)
+            for i, sel in self._back[k]:                  # into the bind pose by the torso joint
+                if len(sel):
+                    inv = inv_torso[:, i, :3, :]                                             # (T, 3, 4)
+                    q[:, sel] = p[:, sel] @ inv[..., :3].transpose(0, 2, 1) + inv[:, None, :, 3]
             grid = ((q - self.lo) / self.cell).reshape(-1, 3).T
             sd = map_coordinates(self.sd, grid, order=1, mode="constant", cval=1.0).reshape(q.shape[:2])
             deep = np.argmin(sd, axis=1)
@@ -184,18 +194,19 @@ def _ease(angle: np.ndarray, fps: float, seconds: float, wrap: bool) -> np.ndarr
 
 def arm_space(avatar: Avatar, clips, margin: float = 0.005, cell: float = 0.015,
               shoulder_zone: float = 0.08, ease: float = 0.15, max_angle: float = 25.0,
-              stride: int = 3, rounds: int = 3) -> tuple[list[Clip], list[ArmSpaceReport]]:
+              samples: int = 2000, rounds: int = 3) -> tuple[list[Clip], list[ArmSpaceReport]]:
     """``clips`` (on ``avatar``'s skeleton) with each upper arm raised sideways, frame by
     frame, just enough that the arm stays ``margin`` metres out of the torso (see the
     module doc), eased over ``ease`` seconds either side, never more than ``max_angle``
     degrees. ``rounds`` of measuring and raising (a raised arm's deepest point moves);
-    ``cell``: the distance grid's spacing, ``stride``: every how many arm vertices are
-    tested. Returns the new clips and an :class:`ArmSpaceReport` for each."""
+    ``cell``: the distance grid's spacing, ``samples``: about how many vertices of each
+    arm are tested (spread over it; None: every one). Returns the new clips and an
+    :class:`ArmSpaceReport` for each."""
     clips = list(clips)
     for clip in clips:
         if clip.skeleton.names != avatar.skeleton.names:
             raise ArmSpaceError(f"clip {clip.name!r} is not on this avatar's skeleton")
-    torso = _Torso(avatar, cell, shoulder_zone, stride)
+    torso = _Torso(avatar, cell, shoulder_zone, samples)
     out, reports = [], []
     for clip in clips:
         new, report = _clear(torso, clip, margin, ease, max_angle, rounds)

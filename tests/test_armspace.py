@@ -36,7 +36,7 @@ def _names(clips):
 def test_arms_are_kept_out_of_a_heavy_torso(ben):
     avatar, plain, spaced, result = ben
     plain, spaced = _names(plain), _names(spaced)
-    fine = _Torso(avatar, cell=0.008, shoulder_zone=0.08, stride=1)       # every arm vertex, 8 mm grid
+    fine = _Torso(avatar, cell=0.008, shoulder_zone=0.08, samples=None)       # every arm vertex, 8 mm grid
     for name in ("walk", "jump"):
         before, _ = fine.depths(plain[name])
         after, _ = fine.depths(spaced[name])
