@@ -236,13 +236,27 @@ class Crowd:
         hz = np.where(still, 1.0, hz / np.maximum(norm, 1e-12))
         rx, rz = -hz[g], hx[g]                           # the group's right (as pass_right's)
         across = (p[:, 0] - cx[g]) * rx + (p[:, 1] - cz[g]) * rz
-        order = np.lexsort((across, g))
+        # A group standing still (at a waypoint) makes a circle instead, each member at its
+        # own bearing from the centre, facing in (:meth:`facing`).
+        standing = np.zeros(self.group_count, bool)
+        standing[g] = True
+        np.logical_and.at(standing, g, self.dwell_left[idx] > 0)
+        bearing = np.arctan2(p[:, 0] - cx[g], p[:, 1] - cz[g])
+        key = np.where(standing[g], bearing, across)
+        order = np.lexsort((key, g))
         start = np.concatenate([[0], np.cumsum(size[:-1])]).astype(np.int64)
         rank = np.empty(len(idx), np.int64)
         rank[order] = np.arange(len(idx)) - start[g[order]]
         offset = (rank - 0.5 * (size[g] - 1.0)) * s.group_spacing
-        pull = np.stack([cx[g] + rx * offset - p[:, 0], cz[g] + rz * offset - p[:, 1]], 1) * s.group_strength
-        top = 0.8 * self.desired_speed[idx]
+        slot = np.stack([cx[g] + rx * offset, cz[g] + rz * offset], 1)
+        ring = np.maximum(0.5 * s.group_spacing / np.sin(np.pi / np.maximum(size[g], 2.0)), 0.4)
+        first = np.zeros(self.group_count)
+        first[g[rank == 0]] = bearing[rank == 0]
+        angle = first[g] + 2 * np.pi * rank / size[g]
+        circle = np.stack([cx[g] + ring * np.sin(angle), cz[g] + ring * np.cos(angle)], 1)
+        slot = np.where(standing[g][:, None], circle, slot)
+        pull = (slot - p) * s.group_strength
+        top = np.where(standing[g], 0.3, 0.8 * self.desired_speed[idx])
         mag = np.hypot(pull[:, 0], pull[:, 1])
         out[idx] = pull * np.minimum(1.0, top / np.maximum(mag, 1e-9))[:, None]
         return out
@@ -355,6 +369,27 @@ class Crowd:
         top = np.maximum(self.desired_speed * 1.25, 0.3)
         norm = np.hypot(want[:, 0], want[:, 1])
         return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
+
+    def facing(self) -> np.ndarray:
+        """(N,) headings (radians) for agents to turn to while they stand: the members of
+        a group standing at a waypoint face its centre (NaN for everyone else), for
+        :meth:`runtime.locomotion.Locomotion.update`."""
+        out = np.full(self.count, np.nan)
+        if not self.group_count:
+            return out
+        idx = self._members
+        g = self.group[idx]
+        stand = self.dwell_left[idx] > 0
+        if not stand.any():
+            return out
+        size = np.bincount(g, minlength=self.group_count).astype(np.float64)
+        p = self.position[idx]
+        cx = np.bincount(g, p[:, 0], self.group_count) / size
+        cz = np.bincount(g, p[:, 1], self.group_count) / size
+        to_x, to_z = cx[g] - p[:, 0], cz[g] - p[:, 1]
+        ok = stand & (np.hypot(to_x, to_z) > 0.05)
+        out[idx[ok]] = np.arctan2(to_x[ok], to_z[ok])
+        return out
 
     def _with_groups(self, which: np.ndarray) -> np.ndarray:
         """``which`` (N,) bool widened to whole groups, whose members then share the

@@ -195,9 +195,12 @@ class Locomotion:
         i1 = np.minimum(i + 1, self._jump.shape[1] - 1)
         return self._jump[kind, i] * (1 - a) + self._jump[kind, i1] * a
 
-    def update(self, dt: float, desired_velocity) -> np.ndarray:
+    def update(self, dt: float, desired_velocity, facing=None) -> np.ndarray:
         """Advance by ``dt`` seconds towards the desired ground velocities (N, 2) (x, z)
-        m/s; moves :attr:`position` and returns the (N, 2) displacement applied."""
+        m/s; moves :attr:`position` and returns the (N, 2) displacement applied.
+        ``facing``: (N,) headings (radians) to stand and turn to for agents asked for
+        less than 0.5 m/s (a shuffle into place; NaN: walk as asked), as people
+        standing together turn to each other."""
         dt = float(dt)
         if not (np.isfinite(dt) and dt >= 0):
             raise LocomotionError(f"dt = {dt!r}: must be a finite number of seconds >= 0")
@@ -208,7 +211,16 @@ class Locomotion:
         s = self.settings
         want = np.hypot(vd[:, 0], vd[:, 1])
         moving = want > 1e-3
+        turn_to = None
+        if facing is not None:
+            f = np.asarray(facing, np.float64)
+            if f.shape != (n,):
+                raise LocomotionError(f"facing: expected ({n},) headings, got {f.shape}")
+            turn_to = np.isfinite(f) & (want < 0.5)
+            moving &= ~turn_to
         err = np.where(moving, _wrap(np.arctan2(vd[:, 0], vd[:, 1]) - self.heading), 0.0)
+        if turn_to is not None and turn_to.any():
+            err = np.where(turn_to, _wrap(np.where(turn_to, f, 0.0) - self.heading), err)
         jumping = self.jump_time >= 0
         # 1. heading
         limit = self.turn_limit()

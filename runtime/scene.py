@@ -425,7 +425,7 @@ class CrowdScene:
         vd = crowd.desired_velocity(dt, loco.heading, vel)
         t1 = time.perf_counter()
         tm["steer"] = t1 - t0
-        loco.update(dt, vd)
+        loco.update(dt, vd, crowd.facing())
         crowd.resolve_overlaps()
         t2 = time.perf_counter()
         tm["locomotion"] = t2 - t1

@@ -27,9 +27,10 @@ def _run(clips, crowd, seconds, each=None, dt=1 / 30):
     loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position,
                       np.random.default_rng(0).uniform(-np.pi, np.pi, n))
     crowd.position = loco.position
+    crowd.loco = loco
     worst = 0.0
     for f in range(int(seconds / dt)):
-        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt), crowd.facing())
         crowd.resolve_overlaps()
         o = crowd.overlaps()
         worst = max(worst, float(o.max()) if len(o) else 0.0)
@@ -103,25 +104,46 @@ def test_a_group_walks_at_its_slowest_members_pace(clips):
 
 
 def test_a_group_stands_at_a_waypoint_together_and_walks_on_together(clips):
+    # Four groups of three between three waypoints that hold them 3-6 s, 45 s; standing,
+    # they gather round their centre and turn to it (the same crowd without being told
+    # whom to face, in the same run: they stand as they arrived).
     ob = Obstacles(circles=[(0.0, 0.0, 1.0, 2.0)])
-    nav = Navigation(ob, (-12, -12, 12, 12), [[-8.0, -8.0], [8.0, 8.0], [8.0, -8.0]], 0.5, RADIUS + 0.05,
-                     dwell=[[3, 6], [3, 6], [3, 6]])
     group = np.repeat(np.arange(4), 3)
     start = np.random.default_rng(2).uniform(-6, 6, (12, 2))
     start[np.linalg.norm(start, axis=1) < 1.6] += 2.0
-    crowd = Crowd(start, RADIUS, 1.3, seed=4, navigation=nav, group=group,
-                  settings=SteeringSettings(bounds=(-12, -12, 12, 12)))
-    stood = np.zeros(12)
+    figures = {}
+    for turn in (True, False):
+        nav = Navigation(ob, (-12, -12, 12, 12), [[-8.0, -8.0], [8.0, 8.0], [8.0, -8.0]], 0.5, RADIUS + 0.05,
+                         dwell=[[3, 6], [3, 6], [3, 6]])
+        crowd = Crowd(start.copy(), RADIUS, 1.3, seed=4, navigation=nav, group=group,
+                      settings=SteeringSettings(bounds=(-12, -12, 12, 12)))
+        if not turn:
+            crowd.facing = lambda n=crowd.count: np.full(n, np.nan)
+        stood = np.zeros(12)
+        facing, ring = [], []
 
-    def check(f, c):
-        for i in range(4):
-            k = group == i
-            assert len(set(c.waypoint[k])) == 1 and len(set(np.round(c.dwell_left[k], 9))) == 1
-        stood[:] += (c.dwell_left > 0) / 30
+        def check(f, c, stood=stood, facing=facing, ring=ring):
+            for i in range(4):
+                k = group == i
+                assert len(set(c.waypoint[k])) == 1 and len(set(np.round(c.dwell_left[k], 9))) == 1
+                if c.dwell_left[k][0] > 0 and stood[k][0] > 2.0:        # two seconds into standing
+                    p = c.position[k]
+                    to = p.mean(0) - p
+                    want = np.arctan2(to[:, 0], to[:, 1])
+                    facing.extend(np.degrees(np.abs((c.loco.heading[k] - want + np.pi) % (2 * np.pi) - np.pi)))
+                    ring.extend(np.hypot(to[:, 0], to[:, 1]))
+            stood[:] += (c.dwell_left > 0) / 30
 
-    _run(clips, crowd, 45.0, check)
-    print(f"\nwaypoints reached per group {crowd.goals_reached[::3].tolist()}, stood {stood[::3].round(1)} s")
-    assert np.all(crowd.goals_reached >= 2) and np.all(stood >= 3.0)
+        _run(clips, crowd, 45.0, check)
+        figures[turn] = np.percentile(facing, [50, 75]), float(np.median(ring))
+        assert np.all(crowd.goals_reached >= 2) and np.all(stood >= 3.0)
+    print(f"\nstanding: heading off the group's centre, median and p75 (deg), and distance from it (m): "
+          f"turning to it {figures[True]}, not {figures[False]}")
+    (med, p75), ring = figures[True]
+    (med0, p75_0), _ = figures[False]
+    assert med < 15.0 and med < 0.4 * med0
+    assert p75 < 0.7 * p75_0
+    assert 0.35 < ring < 0.8                      # three 0.8 m apart round a circle: 0.46 m
 
 
 def test_group_ids_are_checked_and_a_group_of_one_walks_alone():
