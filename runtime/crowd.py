@@ -59,17 +59,26 @@ class SteeringSettings:
     pass_right: share of an agent's avoidance push also turned to its right (0: none).
         Oncoming agents then step aside the same way and a counterflow through a gap
         forms lanes instead of a jam: 300 agents crossing examples/plaza.json (walls with
-        two 3 m gaps) for 60 s, four seeds, reached 346 waypoints on average with 0 and
-        74 of them none; with 0.2 480 and 20, 0.3 489 and 18, 0.4 461 and 26.
+        two 3 m gaps) for 60 s along the shortest ways, four seeds, reached 328 waypoints
+        on average with 0 and 86 of them none, 379 and 54 with 0.3. (Before the headway
+        speed, walking on at full speed: 346 and 74, 489 and 18; 0.2 480, 0.4 461.)
     replan_interval: with navigation, seconds in which every waypoint's way is planned
         again round the crowd as it stands (:meth:`runtime.navigation.Navigation.replan`:
         a queue or an oncoming stream costs the time it takes to get through, so a
         wider gap farther off is used), one waypoint after another over the frames;
-        0: the shortest ways only. 300 agents on examples/plaza.json for 60 s, four
-        seeds: 502 waypoints on average and 20.5 agents stuck along the shortest ways;
-        replanned every 1 s 635 and 0.25, every 2 s 620 and 2.5, every 4 s 596 and 2.
-        It costs about 3.5 ms a frame at 30 fps for 16 waypoints on a 92 m square
-        (benchmarks/bench_navigation.py).
+        0: the shortest ways only. The same plaza and seeds: 379 waypoints and 54 agents
+        stuck along the shortest ways, 476 and 19 replanned every 2 s. (Before the
+        headway speed: 502 and 20.5; replanned every 1 s 635 and 0.25, every 2 s 620
+        and 2.5, every 4 s 596 and 2.) It costs about 3.5 ms a frame at 30 fps for 16
+        waypoints on a 92 m square (benchmarks/bench_navigation.py).
+    headway_time: seconds of walking the room ahead must hold: an agent walks no faster
+        than its gap to the first body in its way that walks the same way, over this, as
+        in the collision-free speed model (Tordeux, Chraibi and Seyfried 2016; one
+        standing or coming the other way the avoidance steers round; 0: walk at the
+        desired speed until the avoidance turns it aside). 0.4 s puts the speed of a
+        one-way crowd within 0.11 m/s of Weidmann's fundamental diagram from 0.5 to 3
+        persons a square metre, where without it the crowd walks up to 0.48 m/s too
+        fast (benchmarks/bench_fundamental.py).
     group_spacing: metres between neighbours of a group walking abreast.
     group_strength: m/s of pull per metre a group member is from its place in the
         group's line (0: members share goals and pace but keep no formation).
@@ -93,6 +102,7 @@ class SteeringSettings:
     replan_interval: float = 2.0
     group_spacing: float = 0.8
     group_strength: float = 1.0
+    headway_time: float = 0.4
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -105,6 +115,8 @@ class SteeringSettings:
             raise CrowdError(f"replan_interval {self.replan_interval}: expected seconds >= 0")
         if not (self.group_spacing > 0 and self.group_strength >= 0):
             raise CrowdError("group_spacing must be > 0 and group_strength >= 0")
+        if not self.headway_time >= 0:
+            raise CrowdError(f"headway_time {self.headway_time}: expected seconds >= 0")
 
 
 class Crowd:
@@ -307,6 +319,10 @@ class Crowd:
         # goal seeking (new goals for agents that arrived)
         dist, way = self._way_to_goals(dt)
         speed = self._group_pace(self.desired_speed) * np.minimum(1.0, dist / s.arrive_distance)
+        if n > 1:
+            _, j, valid = self._neighbours()
+            if s.headway_time > 0:
+                speed = np.minimum(speed, self._headway_speed(way, j, valid))
         want = way * speed[:, None] + self._keep_together(way)
         # wandering
         self.wander += self.rng.normal(0.0, s.wander_rate * np.sqrt(max(dt, 1e-9)), n)
@@ -317,7 +333,6 @@ class Crowd:
         # predictive avoidance and separation with the nearest neighbours (component
         # arrays: reductions over a length-2 axis are slow in numpy)
         if n > 1:
-            _, j, valid = self._neighbours()
             px, pz, vx, vz = p[:, 0], p[:, 1], v[:, 0], v[:, 1]
             xx = px[j] - px[:, None]                               # (N, K) to neighbour
             xz = pz[j] - pz[:, None]
@@ -390,6 +405,29 @@ class Crowd:
         ok = stand & (np.hypot(to_x, to_z) > 0.05)
         out[idx[ok]] = np.arctan2(to_x[ok], to_z[ok])
         return out
+
+    def _headway_speed(self, way: np.ndarray, j: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """(N,) the fastest each agent may walk along ``way`` (N, 2) for the room ahead of
+        it: the gap along its way to the first neighbour its body would touch (one not
+        coming the other way), over
+        ``headway_time`` (the collision-free speed model of Tordeux, Chraibi and Seyfried
+        2016, which reproduces the fundamental diagram of pedestrian flow: speed falling
+        with density as each step needs room); unlimited with nobody in the way."""
+        s = self.settings
+        p = self.position
+        xx = p[j, 0] - p[:, None, 0]
+        xz = p[j, 1] - p[:, None, 1]
+        ex, ez = way[:, 0:1], way[:, 1:2]
+        along = xx * ex + xz * ez
+        lateral2 = xx * xx + xz * xz - along * along
+        reach = self.radius[:, None] + self.radius[j]
+        # Only bodies walking the same way: one standing or coming the other way the
+        # predictive avoidance steers round (braking for it would leave nothing to avoid)
+        toward = self.velocity[j, 0] * ex + self.velocity[j, 1] * ez
+        ahead = valid & (along > 0) & (lateral2 < reach * reach) & (toward > 0.2)
+        gap = along - np.sqrt(np.maximum(reach * reach - lateral2, 0.0))
+        room = np.where(ahead, np.maximum(gap, 0.0), np.inf).min(axis=1)
+        return room / s.headway_time
 
     def _with_groups(self, which: np.ndarray) -> np.ndarray:
         """``which`` (N,) bool widened to whole groups, whose members then share the

@@ -95,3 +95,21 @@ def test_grid_neighbours_equal_the_kdtree():
     da = np.linalg.norm(p[ja] - p[:, None], axis=-1)[va]
     db = np.linalg.norm(p[jb] - p[:, None], axis=-1)[vb]
     assert np.abs(da - db).max() < 1e-12
+
+
+def test_a_one_way_crowd_slows_with_density_as_weidmanns_fundamental_diagram():
+    # A corridor whose ends join at 1 and 2 persons a square metre (benchmarks/
+    # bench_fundamental.py, 30 s each): with the headway speed (the default) within
+    # 0.15 m/s of Weidmann's curve; without it, walking on at nearly full speed.
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    from bench_fundamental import corridor_speed, weidmann
+
+    got = {(rho, h): corridor_speed(rho, h, seconds=30.0) for rho in (1.0, 2.0) for h in (0.4, 0.0)}
+    print(f"\nspeed (m/s) at 1 and 2 /m2: headway {got[1.0, 0.4]:.2f}, {got[2.0, 0.4]:.2f}; none "
+          f"{got[1.0, 0.0]:.2f}, {got[2.0, 0.0]:.2f}; Weidmann {weidmann(1.0):.2f}, {weidmann(2.0):.2f}")
+    for rho in (1.0, 2.0):
+        assert abs(got[rho, 0.4] - weidmann(rho)) < 0.15
+    assert got[2.0, 0.0] > weidmann(2.0) + 0.3

@@ -373,11 +373,11 @@ def test_passing_on_the_right_and_replanning_round_the_crowd_unjam_the_plaza(cli
     # 300 agents crossing the demo's plaza (walls with two 3 m gaps, columns, kiosks,
     # waypoints that hold agents a while) for 60 s, the same start each time:
     # 1. along the shortest ways, with no side to pass on, oncoming agents block each
-    #    other in the gaps (four seeds: 331-361 waypoints);
-    # 2. passing on the right forms lanes (462-505);
+    #    other in the gaps (four other seeds: 275-369 waypoints);
+    # 2. passing on the right forms lanes (349-418);
     # 3. replanning round the crowd every 2 s (the default) also sends the streams
-    #    through different gaps and round the queues (four other seeds: 502 -> 620 on
-    #    average, agents that reached none 20.5 -> 2.5; SteeringSettings doc).
+    #    through different gaps and round the queues (453-501; agents that reached none
+    #    on average 86, 54 and 19; SteeringSettings doc).
     from pathlib import Path
 
     layout = read_scene(Path(__file__).resolve().parents[1] / "examples" / "plaza.json")

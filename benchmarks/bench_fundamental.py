@@ -1,0 +1,94 @@
+"""The crowd's fundamental diagram: walking speed against density in a one-way corridor,
+against Weidmann's (1993) empirical curve, printed, never asserted.
+
+    python benchmarks/bench_fundamental.py [--densities 0.5,1,1.5,2,2.5,3] [--seconds 40]
+
+A 30 x 6 m corridor whose ends join (an agent leaving at +x comes back at -x), walls
+along its sides (the steering's soft bounds), agents of 0.28 m radius wanting a normal
+spread of speeds (1.34 +- 0.26 m/s, Weidmann's free speed) towards +x, started at
+random; after 10 s the mean x speed of those in the middle 10 m is averaged over the
+rest. Each density runs with the default ``SteeringSettings.headway_time`` (0.4 s: an
+agent walks no faster than the room ahead of it allows) and, the baseline in the same
+run, without it (0: full speed until the avoidance steers aside). Weidmann:
+v = 1.34 (1 - exp(-1.913 (1/rho - 1/5.4))) m/s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import machine  # noqa: E402  (benchmarks/machine.py, beside this script)
+
+from runtime.crowd import Crowd, SteeringSettings  # noqa: E402
+
+LENGTH, WIDTH, RADIUS = 30.0, 6.0, 0.28
+
+
+def weidmann(density: float, free: float = 1.34) -> float:
+    """m/s: Weidmann's fundamental diagram at ``density`` persons a square metre."""
+    return max(0.0, free * (1.0 - np.exp(-1.913 * (1.0 / density - 1.0 / 5.4))))
+
+
+def corridor_speed(density: float, headway_time: float, seconds: float = 40.0, seed: int = 0,
+                   clips=None) -> float:
+    """Mean speed (m/s) along the corridor at ``density`` (see the module doc)."""
+    from motions.defaults import default_clips
+    from runtime.animation import LocomotionClips
+    from runtime.locomotion import Locomotion
+
+    clips = clips or LocomotionClips(default_clips(progress=False))
+    n = int(round(density * LENGTH * WIDTH))
+    rng = np.random.default_rng(seed)
+    pos = np.stack([rng.uniform(-LENGTH / 2, LENGTH / 2, n),
+                    rng.uniform(-WIDTH / 2 + 0.3, WIDTH / 2 - 0.3, n)], 1)
+    speed = rng.normal(1.34, 0.26, n).clip(0.7, 2.0)
+    crowd = Crowd(pos, RADIUS, speed, goal=pos + [1000.0, 0.0], seed=seed + 1,
+                  settings=SteeringSettings(bounds=(-1e4, -WIDTH / 2, 1e4, WIDTH / 2), replan_interval=0.0,
+                                            headway_time=headway_time))
+    loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position, np.full(n, np.pi / 2))
+    crowd.position = loco.position
+    for _ in range(30):
+        crowd.resolve_overlaps()
+    dt, speeds = 1 / 30, []
+    for f in range(int(seconds / dt)):
+        crowd.goal = crowd.position + [1000.0, 0.0]
+        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+        crowd.resolve_overlaps()
+        crowd.position[crowd.position[:, 0] > LENGTH / 2, 0] -= LENGTH      # the ends join
+        if f * dt >= 10.0:
+            vx = loco.last_displacement[:, 0] / dt
+            mid = (np.abs(crowd.position[:, 0]) < 5.0) & (np.abs(vx) < 5.0)     # not the one wrapped
+            speeds.append(float(vx[mid].mean()))
+    return float(np.mean(speeds))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--densities", default="0.5,1,1.5,2,2.5,3")
+    ap.add_argument("--seconds", type=float, default=40.0)
+    a = ap.parse_args(argv)
+    from motions.defaults import default_clips
+    from runtime.animation import LocomotionClips
+
+    clips = LocomotionClips(default_clips(progress=False))
+    print(f"machine: {machine.describe()}")
+    print(f"{'density':>10} {'agents':>7} {'Weidmann':>9} {'headway 0.4 s':>14} {'none':>7}   (m/s)")
+    for rho in (float(x) for x in a.densities.split(",")):
+        t0 = time.perf_counter()
+        with_headway = corridor_speed(rho, 0.4, a.seconds, clips=clips)
+        without = corridor_speed(rho, 0.0, a.seconds, clips=clips)
+        n = int(round(rho * LENGTH * WIDTH))
+        print(f"{rho:8.1f}/m2 {n:7d} {weidmann(rho):9.2f} {with_headway:14.2f} {without:7.2f}   "
+              f"({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
