@@ -738,9 +738,11 @@ def cmd_crowd(args) -> int:
     out = crowd(library=args.library, count=args.count, seed=args.seed, window=args.window,
                 record=args.record, frames=args.frames, size=args.size, captures=args.captures,
                 gltf=tuple(args.gltf or ()), motions=motions, skinning=_skinning(args), scene=args.scene,
-                groups=args.groups)
+                groups=args.groups, trajectories=args.trajectories)
     _report_run(f"crowd of {out.get('count')} characters ({out.get('kinds')} avatars from "
                 f"{out.get('source')})", out)
+    if out.get("trajectories"):
+        print(f"trajectories: {out['trajectories']}")
     return 0
 
 
@@ -1029,6 +1031,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--groups", type=float, metavar="SHARE",
                    help="share of the people walking in groups of 2-4 (together, abreast, talking; "
                         "default 0.5; 0: everyone alone)")
+    s.add_argument("--trajectories", metavar="OUT.csv",
+                   help="write every character's position, heading, speed, group and waypoint at every "
+                        "frame, for analysis")
     s.set_defaults(func=cmd_crowd)
 
     bench = sub.add_parser("bench", help="benchmarks")

@@ -272,7 +272,7 @@ def _with_layout(settings: SceneSettings, scene) -> SceneSettings:
 def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, record=None,
           frames: int | None = None, size=(640, 480), captures: str = "latest", gltf=(),
           fps: float = 30.0, settings: SceneSettings | None = None, ground=None, motions=None,
-          skinning: str = "linear", scene=None, groups: float | None = None) -> dict:
+          skinning: str = "linear", scene=None, groups: float | None = None, trajectories=None) -> dict:
     """A crowd walking, running and jumping and looking at a moving target (see
     :class:`runtime.scene.CrowdScene`). library: a library folder (None: the default
     library; without one, built-in mannequins). gltf: rigged glTF files whose
@@ -280,8 +280,9 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
     set (:func:`runtime.population.motion_set`). skinning: :attr:`RenderSettings.skinning`.
     scene: a scene file (obstacles, waypoints, bounds: :func:`runtime.navigation.read_scene`)
     or a :class:`runtime.navigation.SceneLayout`. groups: share of the people walking in
-    groups (:attr:`SceneSettings.group_fraction`; None: the settings'). Returns a summary
-    dict."""
+    groups (:attr:`SceneSettings.group_fraction`; None: the settings'). trajectories: a
+    .csv path to write every character's position, heading, speed, group and waypoint
+    at every frame to (:mod:`runtime.trajectories`). Returns a summary dict."""
     size = parse_size(size)
     render_settings = RenderSettings(skinning=skinning)
     if count < 1:
@@ -297,6 +298,14 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
         except SceneError as exc:
             raise AppError(f"--groups {groups}: {exc}") from None
     orbit = None
+    recorder = None
+    if trajectories is not None:
+        from .trajectories import TrajectoryError, TrajectoryRecorder
+
+        try:
+            recorder = TrajectoryRecorder(trajectories)
+        except TrajectoryError as exc:
+            raise AppError(str(exc)) from None
     # The context first: without a display this fails before anything is loaded.
     with _context(size, window, "rapid-avatar crowd") as gl, Renderer(gl, render_settings) as r:
         clips = motion_set(motions) if motions else None
@@ -327,12 +336,16 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
             else:
                 cam = world.default_camera(size)
             world.update(dt, eye=cam.eye)
+            if recorder is not None:
+                recorder.record(world, world.time, dt)
             last["camera"] = cam
             upd.append(world.timings["total"])
             world.render(r, cam, text=f"{fps_now:4.0f} fps  {world.count} characters  "
                                      f"update {world.timings['total']:.1f} ms")
 
         out = _loop(gl, frames, record, fps, step)
+    if recorder is not None:
+        out["trajectories"] = recorder.write()
     obstacles = world.navigation.obstacles if world.navigation is not None else None
     out.update(count=pop.count, kinds=len(pop.kinds), source=source, obstacles=obstacles,
                goals_reached=int(world.crowd.goals_reached.sum()), groups=world.crowd.group_count,

@@ -203,3 +203,35 @@ def test_the_crowd_command_takes_the_share_in_groups(tmp_path, monkeypatch, caps
     assert main(["crowd", "--count", "5", "--frames", "1", "--record", str(tmp_path / "b"), "--size", "160x128",
                  "--groups", "2"]) == 2
     assert "--groups 2.0: group_fraction 2.0: expected a share in [0, 1]" in capsys.readouterr().err
+
+
+def test_the_crowd_writes_its_trajectories(tmp_path, monkeypatch, capsys):
+    from avatar_cli.main import main
+    from runtime.app import crowd
+    from runtime.trajectories import COLUMNS
+
+    monkeypatch.setenv("AVATAR_LIBRARY", str(tmp_path / "no-library"))
+    path = tmp_path / "crowd.csv"
+    out = crowd(count=20, frames=12, record=tmp_path / "f", size=(160, 128), trajectories=path, fps=30.0)
+    assert out["trajectories"] == path
+    lines = path.read_text().splitlines()
+    assert lines[0] == ",".join(COLUMNS)
+    table = np.loadtxt(path, delimiter=",", skiprows=1)
+    assert table.shape == (12 * 20, len(COLUMNS))
+    frame, time_s, ids, x, y, z, heading, speed, group = (table[:, k] for k in range(9))
+    assert np.array_equal(frame, np.repeat(np.arange(12), 20)) and np.array_equal(ids, np.tile(np.arange(20), 12))
+    assert np.allclose(np.diff(np.unique(time_s)), 1 / 30, atol=1e-4)
+    last = table[frame == 11]
+    assert np.allclose(last[:, 3:6], out["positions"], atol=1e-3)          # where the scene left them
+    # A speed is the step just taken over the frame's time.
+    xs, zs = x.reshape(12, 20), z.reshape(12, 20)
+    step = np.hypot(np.diff(xs, axis=0), np.diff(zs, axis=0)) * 30
+    assert np.abs(step - speed.reshape(12, 20)[1:]).max() < 0.05           # overlaps move a body a little too
+    assert set(np.unique(group)) <= set(range(-1, 20)) and (group >= 0).any()
+    # Refused up front, by name: a folder that is not there, a table not named .csv.
+    assert main(["crowd", "--count", "5", "--frames", "1", "--record", str(tmp_path / "b"), "--size", "160x128",
+                 "--trajectories", str(tmp_path / "nowhere" / "t.csv")]) == 2
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["crowd", "--count", "5", "--frames", "1", "--record", str(tmp_path / "b"), "--size", "160x128",
+                 "--trajectories", str(tmp_path / "t.json")]) == 2
+    assert ".csv table" in capsys.readouterr().err
