@@ -11,6 +11,14 @@ rest. Each density runs with the default ``SteeringSettings.headway_time`` (0.4 
 agent walks no faster than the room ahead of it allows) and, the baseline in the same
 run, without it (0: full speed until the avoidance steers aside). Weidmann:
 v = 1.34 (1 - exp(-1.913 (1/rho - 1/5.4))) m/s.
+
+Then the flow through a bottleneck: 150 agents started in a 16 x 9.5 m block behind a
+wall with one opening of ``--widths`` metres, heading for a waypoint 12 m beyond it
+(flow fields on a 0.25 m grid, along the shortest ways); the flow is the middle 60 % of
+the crossings over the time they took, and the specific flow that over the width.
+For comparison: the maximum of Weidmann's curve, about 1.2 persons a metre a second
+(what fire-safety design uses, about 1.3), and bottleneck experiments with motivated
+young adults, about 1.9 (Seyfried et al. 2009).
 """
 
 from __future__ import annotations
@@ -69,10 +77,50 @@ def corridor_speed(density: float, headway_time: float, seconds: float = 40.0, s
     return float(np.mean(speeds))
 
 
+def bottleneck_flow(width: float, headway_time: float, seconds: float = 90.0, seed: int = 0,
+                    clips=None) -> tuple[float, int]:
+    """(persons a second through an opening ``width`` metres wide, how many crossed);
+    see the module doc."""
+    from motions.defaults import default_clips
+    from runtime.animation import LocomotionClips
+    from runtime.locomotion import Locomotion
+    from runtime.navigation import Navigation, Obstacles
+
+    clips = clips or LocomotionClips(default_clips(progress=False))
+    half, n = 10.0, 150
+    side = (half - width / 2) / 2                        # each wall's half length
+    walls = Obstacles(boxes=[(-(half + width / 2) / 2, 0.0, side, 0.1, 0.0, 2.5),
+                             ((half + width / 2) / 2, 0.0, side, 0.1, 0.0, 2.5)])
+    bounds = (-half, -12.0, half, 14.0)
+    nav = Navigation(walls, bounds, [[0.0, 12.0], [0.0, -11.5]], 0.25, RADIUS + 0.05)
+    rng = np.random.default_rng(seed)
+    pos = np.stack([rng.uniform(-8, 8, n), rng.uniform(-11, -1.5, n)], 1)
+    crowd = Crowd(pos, RADIUS, rng.normal(1.34, 0.26, n).clip(0.8, 2.0), seed=seed + 1, navigation=nav,
+                  settings=SteeringSettings(bounds=bounds, headway_time=headway_time, replan_interval=0.0))
+    loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position, np.zeros(n))
+    crowd.position = loco.position
+    for _ in range(20):
+        crowd.resolve_overlaps()
+    dt, crossed = 1 / 30, np.full(n, np.nan)
+    for f in range(int(seconds / dt)):
+        crowd.waypoint[:] = 0                           # everyone out, none back
+        crowd.goal = nav.waypoints[crowd.waypoint].copy()
+        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+        crowd.resolve_overlaps()
+        new = np.isnan(crossed) & (crowd.position[:, 1] > 0.0)
+        crossed[new] = f * dt
+    t = np.sort(crossed[np.isfinite(crossed)])
+    if len(t) < 20:
+        return float("nan"), len(t)
+    a, b = int(0.2 * len(t)), int(0.8 * len(t))
+    return (b - a) / max(t[b] - t[a], 1e-9), len(t)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--densities", default="0.5,1,1.5,2,2.5,3")
     ap.add_argument("--seconds", type=float, default=40.0)
+    ap.add_argument("--widths", default="1.4,2,3", help="bottleneck openings, metres ('' for none)")
     a = ap.parse_args(argv)
     from motions.defaults import default_clips
     from runtime.animation import LocomotionClips
@@ -87,6 +135,15 @@ def main(argv=None) -> int:
         n = int(round(rho * LENGTH * WIDTH))
         print(f"{rho:8.1f}/m2 {n:7d} {weidmann(rho):9.2f} {with_headway:14.2f} {without:7.2f}   "
               f"({time.perf_counter() - t0:.0f} s)")
+    widths = [float(x) for x in a.widths.split(",") if x.strip()]
+    if widths:
+        print("\nthrough a bottleneck, 150 agents: specific flow (persons a metre a second)")
+        print(f"{'width':>8} {'headway 0.4 s':>14} {'none':>7}")
+    for w in widths:
+        t0 = time.perf_counter()
+        (j1, n1), (j0, n0) = bottleneck_flow(w, 0.4, clips=clips), bottleneck_flow(w, 0.0, clips=clips)
+        print(f"{w:6.1f} m {j1 / w:14.2f} {j0 / w:7.2f}   ({n1} / {n0} crossed in 90 s; "
+              f"{time.perf_counter() - t0:.0f} s)")
     return 0
 
 

@@ -229,6 +229,15 @@ class SceneSettings:
             raise SceneError(f"group_sizes {self.group_sizes}: expected 3 chances (groups of 2, 3, 4) >= 0")
 
 
+def _by_group(group: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The members (group >= 0) ordered by group, and for each the positions in that
+    order where its group begins and ends."""
+    member = np.flatnonzero(group >= 0)
+    member = member[np.argsort(group[member], kind="stable")]
+    g = group[member]
+    return member, np.searchsorted(g, g), np.searchsorted(g, g, side="right")
+
+
 class CrowdScene:
     """A crowd of a :class:`runtime.population.Population` on a ground (see the module
     doc). ``ground``: a :class:`HeightField` (None: flat y = 0)."""
@@ -339,14 +348,9 @@ class CrowdScene:
         """(N,) for each group member the next member of its group (round: the last
         looks at the first), -1 for those alone."""
         out = np.full(len(group), -1, np.int64)
-        member = np.flatnonzero(group >= 0)
-        if len(member):
-            member = member[np.argsort(group[member], kind="stable")]
-            g = group[member]
-            start = np.searchsorted(g, g)
-            end = np.searchsorted(g, g, side="right")
-            at = np.arange(len(member))
-            out[member] = member[np.where(at + 1 < end, at + 1, start)]
+        member, start, end = _by_group(group)
+        at = np.arange(len(member))
+        out[member] = member[np.where(at + 1 < end, at + 1, start)]
         return out
 
     def _looks(self, target) -> tuple[np.ndarray, np.ndarray]:
@@ -371,12 +375,9 @@ class CrowdScene:
         (0.8 m apart, a little jitter); a place in an obstacle or outside the bounds
         keeps the member's own start (it walks over to its group)."""
         out = pos.copy()
-        member = np.flatnonzero(group >= 0)
+        member, start, _ = _by_group(group)
         if not len(member):
             return out
-        member = member[np.argsort(group[member], kind="stable")]
-        g = group[member]
-        start = np.searchsorted(g, g)                    # where each member's group begins
         rank = np.arange(len(member)) - start
         place = pos[member[start]] + np.stack([0.8 * rank, np.zeros(len(member))], 1)
         place += rng.normal(0.0, 0.05, place.shape)
