@@ -321,6 +321,7 @@ class Crowd:
         speed = self._group_pace(self.desired_speed) * np.minimum(1.0, dist / s.arrive_distance)
         if n > 1:
             _, j, valid = self._neighbours()
+            self.neighbours = (j, valid)
             if s.headway_time > 0:
                 speed = np.minimum(speed, self._headway_speed(way, j, valid))
         want = way * speed[:, None] + self._keep_together(way)
@@ -384,6 +385,35 @@ class Crowd:
         top = np.maximum(self.desired_speed * 1.25, 0.3)
         norm = np.hypot(want[:, 0], want[:, 1])
         return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
+
+    def oncoming(self, within: float = 5.0, cone: float = math.radians(40.0), which=None) -> np.ndarray:
+        """(N,) for each agent the nearest neighbour (of the last steering step's, so
+        within ``sensing_radius``) coming towards it within ``within`` metres and
+        ``cone`` radians of its heading, -1 for none: the one a person watches to pass
+        (Jovancevic-Misic and Hayhoe 2009 found walkers fixate pedestrians on a course
+        to meet them in the seconds before passing). ``which``: only these agents
+        (indices; the rest get -1)."""
+        out = np.full(self.count, -1, np.int64)
+        found = getattr(self, "neighbours", None)
+        if found is None or found[0].shape[0] != self.count:
+            return out
+        idx = np.arange(self.count) if which is None else np.asarray(which, np.int64)
+        j, valid = found[0][idx], found[1][idx]
+        p, v = self.position, self.velocity
+        hx, hz = np.sin(self.heading[idx])[:, None], np.cos(self.heading[idx])[:, None]
+        xx = p[j, 0] - p[idx, None, 0]
+        xz = p[j, 1] - p[idx, None, 1]
+        d = np.hypot(xx, xz)
+        ahead = (xx * hx + xz * hz) > d * math.cos(cone)
+        closing = -((v[j, 0] - v[idx, None, 0]) * xx + (v[j, 1] - v[idx, None, 1]) * xz) / np.maximum(d, 1e-9)
+        toward = (v[j, 0] * hx + v[j, 1] * hz) < -0.3          # walking the other way
+        ok = valid & ahead & toward & (closing > 0.5) & (d < within)
+        d = np.where(ok, d, np.inf)
+        k = np.argmin(d, axis=1)
+        rows = np.arange(len(idx))
+        has = np.isfinite(d[rows, k])
+        out[idx[has]] = j[rows, k][has]
+        return out
 
     def facing(self) -> np.ndarray:
         """(N,) headings (radians) for agents to turn to while they stand: the members of

@@ -196,7 +196,9 @@ class SceneSettings:
     :class:`runtime.crowd.Crowd`), of 2, 3 or 4 with the chances ``group_sizes``; they
     start together and walk rather than run. A member not looking at the target turns
     to the next member's face (``face_height`` above the ground) about half the time,
-    in spells of about pi / ``chat_rate`` seconds, as people talking while they walk do.
+    in spells of about pi / ``chat_rate`` seconds, as people talking while they walk do;
+    anyone not looking at the target watches a person coming towards them, a few metres
+    ahead, until they have passed (:meth:`runtime.crowd.Crowd.oncoming`).
     """
 
     near_count: int = 200
@@ -367,6 +369,12 @@ class CrowdScene:
         if np.any(chat):
             look[chat] = self.origin[self.partner[chat]] + np.array([0.0, s.face_height, 0.0])
             weight[chat] = 1.0
+        # Someone coming towards one, about to be passed, is watched (before a partner).
+        coming = self.crowd.oncoming(which=np.flatnonzero(self.near))      # gaze turns the near only
+        watch = (coming >= 0) & ~(weight > 0) | (coming >= 0) & chat
+        if np.any(watch):
+            look[watch] = self.origin[coming[watch]] + np.array([0.0, s.face_height, 0.0])
+            weight[watch] = 1.0
         return look, weight
 
     @staticmethod

@@ -176,15 +176,26 @@ def test_a_crowd_scene_makes_groups_of_friends_who_talk():
     for i in range(len(sizes)):
         k = np.flatnonzero(g == i)
         assert np.ptp(p[k], axis=0).max() < 4.0            # they start together
-    talked = np.zeros(400, bool)
+    talked, watched = np.zeros(400, bool), np.zeros(400, bool)
+    face = np.array([0.0, 1.55, 0.0])
     for _ in range(90):
         scene.update(1 / 30)
-        on = scene.look_weight > 0
-        talked |= on
-        partner = scene.partner[on]
-        assert np.all(partner >= 0)                        # no target: only group members look
-        assert np.allclose(scene.look_at[on], scene.origin[partner] + [0.0, 1.55, 0.0])
+        on = np.flatnonzero(scene.look_weight > 0)
+        # No target: each looks at a partner's face, or at someone coming towards them.
+        at_partner = np.zeros(len(on), bool)
+        mine = scene.partner[on] >= 0
+        at_partner[mine] = np.all(np.abs(scene.look_at[on[mine]] - scene.origin[scene.partner[on[mine]]] - face)
+                                  < 1e-9, axis=1)
+        coming = scene.crowd.oncoming(which=np.flatnonzero(scene.near))[on]
+        at_coming = (coming >= 0) & np.all(np.abs(scene.look_at[on] - scene.origin[np.maximum(coming, 0)] - face)
+                                           < 1e-9, axis=1)
+        assert np.all(at_partner | at_coming)
+        talked[on[at_partner]] = True
+        watched[on[at_coming]] = True
+    print(f"turned to talk: {talked[g >= 0].mean():.2f} of the members; watched someone coming: "
+          f"{watched.mean():.2f} of everyone")
     assert talked[g >= 0].mean() > 0.5 and not talked[g < 0].any()
+    assert watched[g < 0].any()
     with pytest.raises(SceneError, match="group_fraction"):
         SceneSettings(group_fraction=1.5)
     with pytest.raises(SceneError, match="group_sizes"):
@@ -235,3 +246,29 @@ def test_the_crowd_writes_its_trajectories(tmp_path, monkeypatch, capsys):
     assert main(["crowd", "--count", "5", "--frames", "1", "--record", str(tmp_path / "b"), "--size", "160x128",
                  "--trajectories", str(tmp_path / "t.json")]) == 2
     assert ".csv table" in capsys.readouterr().err
+
+
+def test_walkers_watch_the_person_coming_towards_them_until_they_pass(clips):
+    # Two walking towards each other 6 m apart, a third beside the first walking the
+    # same way: each of the two watches the other, the third watches the one coming,
+    # nobody watches someone walking their way, and once past nobody looks back.
+    start = np.array([[0.0, 0.0], [0.3, 6.0], [1.2, 0.0]])
+    crowd = Crowd(start, RADIUS, 1.3, goal=np.array([[0.0, 20.0], [0.3, -20.0], [1.2, 20.0]]), seed=0,
+                  settings=SteeringSettings(bounds=None, wander_strength=0.0))
+    loco = Locomotion([clips], np.zeros(3, np.int64), crowd.position, np.array([0.0, np.pi, 0.0]))
+    crowd.position = loco.position
+    seen = []
+    dt = 1 / 30
+    for _ in range(150):
+        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+        crowd.resolve_overlaps()
+        gap = crowd.position[1, 1] - crowd.position[0, 1]
+        seen.append((gap, *crowd.oncoming()))
+    seen = np.array(seen)
+    walking = np.arange(len(seen)) >= 30                      # a second to get going
+    approaching = walking & (seen[:, 0] > 1.0) & (seen[:, 0] < 3.5)      # within the 4 m they sense
+    assert approaching.sum() > 10
+    assert np.all(seen[approaching, 1] == 1) and np.all(seen[approaching, 2] == 0)
+    assert np.all(seen[approaching, 3] == 1)                 # the third watches the one coming
+    assert not np.any(seen[:, 1:] == 2)                      # nobody watches one walking their way
+    assert np.all(seen[seen[:, 0] < -1.0, 1:] == -1)         # passed: nobody looks back
