@@ -67,7 +67,7 @@ class SteeringSettings:
         a queue or an oncoming stream costs the time it takes to get through, so a
         wider gap farther off is used), one waypoint after another over the frames;
         0: the shortest ways only. The same plaza and seeds: 379 waypoints and 54 agents
-        stuck along the shortest ways, 476 and 19 replanned every 2 s. (Before the
+        stuck along the shortest ways, 463 and 26.5 replanned every 2 s. (Before the
         headway speed: 502 and 20.5; replanned every 1 s 635 and 0.25, every 2 s 620
         and 2.5, every 4 s 596 and 2.) It costs about 3.5 ms a frame at 30 fps for 16
         waypoints on a 92 m square (benchmarks/bench_navigation.py).
@@ -491,17 +491,17 @@ class Crowd:
         due = int(self._replan_clock * k / interval)
         if due <= 0:
             return
+        speed = max(float(np.median(self.desired_speed)) if self.count else 1.3, 0.1)
+        # The crowd is measured four times an interval, on a frame of its own (the
+        # waypoints due wait for the next), and the waypoints reuse its step costs.
+        if self._measured_ago >= 0.25 * interval:
+            self._measured_ago = 0.0
+            self.navigation.replan(self.position, self.mean_velocity, [], free_speed=speed, refresh=True)
+            return
         self._replan_clock -= due * interval / k
         ks = (self._replan_next + np.arange(min(due, k))) % k
         self._replan_next = int(ks[-1] + 1) % k
-        # The crowd is measured four times an interval; the waypoints due in between
-        # reuse the last measure's step costs.
-        refresh = self._measured_ago >= 0.25 * interval
-        if refresh:
-            self._measured_ago = 0.0
-        speed = float(np.median(self.desired_speed)) if self.count else 1.3
-        self.navigation.replan(self.position, self.mean_velocity, ks, free_speed=max(speed, 0.1),
-                               refresh=refresh)
+        self.navigation.replan(self.position, self.mean_velocity, ks, free_speed=speed, refresh=False)
 
     def _way_to_goals(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Distance (N,) left to each agent's goal and the unit direction (N, 2) to walk

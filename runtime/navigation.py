@@ -412,23 +412,26 @@ class Navigation:
         16-connected grid, then its descent directions, in place of
         :attr:`direction` (:attr:`distance` stays the walking distance, which says
         when a waypoint is reached). ``refresh``: measure the crowd afresh (False:
-        reuse the step costs of the last call where there was one). The crowd calls
+        reuse the step costs of the last call where there was one); with no
+        ``waypoints`` (an empty list) it only measures. The crowd calls
         this for a waypoint or two a frame (``SteeringSettings.replan_interval``;
         timings in benchmarks/bench_navigation.py)."""
         from scipy.sparse.csgraph import dijkstra
 
         ks = np.arange(len(self.waypoints)) if waypoints is None else np.asarray(waypoints, np.int64).ravel()
-        if not len(ks):
-            return
         lo, hi = (float(x) for x in density_range)
         if not (0 <= lo < hi and 0 < slowest <= 1 and free_speed > 0):
             raise NavigationError("replan: expected 0 <= density_range[0] < density_range[1], "
                                   "0 < slowest <= 1 and free_speed > 0")
+        if not len(ks) and not refresh:
+            return
         nz, nx = self.shape
         if not refresh and self._step_cost is not None:
             cost, graph = self._step_cost
         else:
             cost, graph = self._measure(positions, velocities, free_speed, lo, hi, slowest)
+        if not len(ks):
+            return                                       # measured only: the waypoints come later
         field = dijkstra(graph, directed=True, indices=self._start[ks]) + self._start_offset[ks, None]
         self.direction[ks] = self._first_steps(field.reshape(len(ks), nz, nx), cost)
 

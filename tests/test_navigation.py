@@ -376,8 +376,8 @@ def test_passing_on_the_right_and_replanning_round_the_crowd_unjam_the_plaza(cli
     #    other in the gaps (four other seeds: 275-369 waypoints);
     # 2. passing on the right forms lanes (349-418);
     # 3. replanning round the crowd every 2 s (the default) also sends the streams
-    #    through different gaps and round the queues (453-501; agents that reached none
-    #    on average 86, 54 and 19; SteeringSettings doc).
+    #    through different gaps and round the queues (424-565; agents that reached none
+    #    on average 86, 54 and 26.5; SteeringSettings doc).
     from pathlib import Path
 
     layout = read_scene(Path(__file__).resolve().parents[1] / "examples" / "plaza.json")
