@@ -504,15 +504,10 @@ def _import_names(name: str, store, count: int, force: bool) -> list[str]:
 
 
 def _one_clip(source, store, what: str, **bvh):
-    """The one clip of ``source`` (a stored or default clip's name, or a motion file);
-    ValueError naming ``what`` when the file holds several."""
-    from avatars.animation import load_motion
+    """The one clip of ``source`` (a stored or default clip's name, or a motion file)."""
+    from avatars.animation import load_one_motion
 
-    clips = load_motion(source, store=store, **bvh)
-    if len(clips) != 1:
-        raise ValueError(f"{what}: {source} holds {len(clips)} clips; import the one to use with "
-                         f"'avatar motions import' and name it")
-    return clips[0]
+    return load_one_motion(source, what, store=store, **bvh)
 
 
 def cmd_motions_export(args) -> int:

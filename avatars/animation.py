@@ -63,6 +63,16 @@ def load_motion(source, *, scale: float = 1.0, up: str = "y", fps: float | None 
         f"clip (default: {', '.join(CLIP_NAMES)}; stored: {', '.join(stored) or 'none'})")
 
 
+def load_one_motion(source, what: str, **kwargs) -> Clip:
+    """The one clip of ``source`` (:func:`load_motion`'s sources and ``kwargs``); a
+    MotionSourceError naming ``what`` when the file holds several."""
+    clips = load_motion(source, **kwargs)
+    if len(clips) != 1:
+        raise MotionSourceError(f"{what}: {source} holds {len(clips)} clips; import the one to use with "
+                                f"'avatar motions import' and name it")
+    return clips[0]
+
+
 @dataclass(frozen=True)
 class RetargetResult:
     """Clips on the avatar's skeleton and what retargeting measured for each.
@@ -215,11 +225,7 @@ def export_motion(source, out, *, onto=None, ik: bool = True, units: str = "cm",
                                 "themselves; --onto applies to .bvh")
     if units not in BVH_UNITS:
         raise MotionSourceError(f"units {units!r}: expected one of {', '.join(BVH_UNITS)}")
-    clips = load_motion(source, scale=scale, up=up, fps=fps, store=store)
-    if len(clips) != 1:
-        raise MotionSourceError(f"{source} holds {len(clips)} clips; import the one to export with "
-                                f"'avatar motions import' and name it")
-    clip = clips[0]
+    clip = load_one_motion(source, "export", scale=scale, up=up, fps=fps, store=store)
     if suffix == ".vrma":
         from .vrma import write_vrma
 

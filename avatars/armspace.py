@@ -11,7 +11,8 @@ to clear it by ``margin``, smoothed over time so that the arm eases out before t
 contact and back after it; frames where the arm is clear keep the clip's own swing.
 
 How deep: the torso's signed distance is sampled once on a grid in the bind pose
-(Open3D's closest points on the mesh, the sign from the closest triangle's side,
+(:func:`avatars.compare.signed_distance`: Open3D's closest points on the mesh, the sign
+from the closest triangle's side,
 ``cell`` metres apart, with whether that closest triangle is the torso's); each arm
 vertex, skinned into the pose, is carried back into the bind pose by the inverse
 transform of the torso joint nearest it (hips, spine, chest, upper chest), and the
@@ -64,9 +65,7 @@ class _Torso:
     test (see the module doc)."""
 
     def __init__(self, avatar: Avatar, cell: float, shoulder_zone: float, samples: int | None):
-        import open3d as o3d
-
-        from .compare import vertex_regions
+        from .compare import signed_distance, vertex_regions
         from .measurements import vrm_joints
 
         bones = vrm_joints(avatar)
@@ -121,16 +120,7 @@ class _Torso:
         shape = np.ceil((hi - lo) / cell).astype(int) + 1
         axes = [lo[i] + cell * np.arange(shape[i]) for i in range(3)]
         pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(f.astype(np.uint32)))
-        ans = scene.compute_closest_points(o3d.core.Tensor(pts.astype(np.float32)))
-        closest = ans["points"].numpy().astype(np.float64)
-        prim = ans["primitive_ids"].numpy().astype(np.int64)
-        tri = v[f[prim]]
-        normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        off = pts - closest
-        sign = np.where(np.einsum("ij,ij->i", off, normal) < 0, -1.0, 1.0)
-        sd = np.linalg.norm(off, axis=1) * sign
+        sd, prim = signed_distance(pts, v, f, return_faces=True)
         # Inside but nearest an arm's (or a leg's) own surface: not the torso's inside.
         sd = np.where((sd < 0) & ~torso_face[prim], cell, sd)
         self.sd = sd.reshape(tuple(shape))

@@ -136,9 +136,11 @@ def vertex_regions(avatar: Avatar) -> np.ndarray:
     return region_of_joint[heaviest]
 
 
-def _signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+def signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray,
+                    return_faces: bool = False):
     """Signed distance (N,) metres of points from a triangle mesh: to the closest point
-    on it, negative on the inner side of the closest triangle."""
+    on it, negative on the inner side of the closest triangle (Open3D's closest points);
+    with ``return_faces`` also (N,) the index of that triangle."""
     try:
         import open3d as o3d
     except ImportError:                                 # pragma: no cover - a dependency
@@ -148,10 +150,12 @@ def _signed_distance(points: np.ndarray, vertices: np.ndarray, faces: np.ndarray
                         o3d.core.Tensor(faces.astype(np.uint32)))
     ans = scene.compute_closest_points(o3d.core.Tensor(points.astype(np.float32)))
     closest = ans["points"].numpy().astype(np.float64)
-    tri = vertices[faces[ans["primitive_ids"].numpy().astype(np.int64)]]
+    prim = ans["primitive_ids"].numpy().astype(np.int64)
+    tri = vertices[faces[prim]]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     off = points - closest
-    return np.linalg.norm(off, axis=1) * np.where(np.einsum("ij,ij->i", off, normal) < 0, -1.0, 1.0)
+    d = np.linalg.norm(off, axis=1) * np.where(np.einsum("ij,ij->i", off, normal) < 0, -1.0, 1.0)
+    return (d, prim) if return_faces else d
 
 
 def _fit(moving: np.ndarray, target_tree: cKDTree, target_v: np.ndarray, target_n: np.ndarray,
@@ -338,7 +342,7 @@ def compare_shapes(before: Avatar, after: Avatar, iterations: int = 30, trim: fl
     vb = vb @ m[:3, :3].T + m[:3, 3]
     normals = b.mesh.vertex_normals.astype(np.float64) @ m[:3, :3].T
     b = replace(b, mesh=replace(b.mesh, vertices=vb.astype(np.float32), normals=normals.astype(np.float32)))
-    d = _signed_distance(vb, va, a.mesh.faces.astype(np.int64))
+    d = signed_distance(vb, va, a.mesh.faces.astype(np.int64))
     area = _vertex_areas(b)
     regions = {}
     for name in REGIONS:
