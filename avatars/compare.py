@@ -176,8 +176,7 @@ def _fit(moving: np.ndarray, target_tree: cKDTree, target_v: np.ndarray, target_
         w, t = x[:3], x[3:]
         angle = float(np.linalg.norm(w))
         k = w / angle if angle > 1e-12 else np.zeros(3)
-        kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        rot = np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx   # Rodrigues
+        rot = _rodrigues(k, np.sin(angle), np.cos(angle))
         step = np.eye(4)
         step[:3, :3], step[:3, 3] = rot, t
         m = step @ m
@@ -251,9 +250,13 @@ def _rotation_between(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     s, c = float(np.linalg.norm(axis)), float(np.dot(u, v))
     if s < 1e-12:
         return np.eye(3)                               # parallel (bones never flip between captures)
-    k = axis / s
+    return _rodrigues(axis / s, s, c)
+
+
+def _rodrigues(k: np.ndarray, sin: float, cos: float) -> np.ndarray:
+    """(3, 3) rotation about the unit axis ``k`` by the angle of ``sin`` and ``cos``."""
     kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * kx + (1 - c) * kx @ kx
+    return np.eye(3) + sin * kx + (1 - cos) * kx @ kx
 
 
 def with_proportions(a: Avatar, b: Avatar) -> Avatar:

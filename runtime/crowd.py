@@ -225,6 +225,17 @@ class Crowd:
         out[idx] = slowest[self.group[idx]]
         return out
 
+    def _group_centres(self):
+        """The members (indices), their groups, positions (M, 2), each group's size and
+        centroid (x, z)."""
+        idx = self._members
+        g = self.group[idx]
+        p = self.position[idx]
+        size = np.bincount(g, minlength=self.group_count).astype(np.float64)
+        cx = np.bincount(g, p[:, 0], self.group_count) / size
+        cz = np.bincount(g, p[:, 1], self.group_count) / size
+        return idx, g, p, size, cx, cz
+
     def _keep_together(self, way: np.ndarray) -> np.ndarray:
         """(N, 2) pull (m/s) of each group member towards its place in its group's line
         abreast: across the group's mean way (``way``, (N, 2) unit directions to the
@@ -234,12 +245,7 @@ class Crowd:
         out = np.zeros((self.count, 2))
         if not self.group_count or s.group_strength <= 0:
             return out
-        idx = self._members
-        g = self.group[idx]
-        p = self.position[idx]
-        size = np.bincount(g, minlength=self.group_count).astype(np.float64)
-        cx = np.bincount(g, p[:, 0], self.group_count) / size
-        cz = np.bincount(g, p[:, 1], self.group_count) / size
+        idx, g, p, size, cx, cz = self._group_centres()
         hx = np.bincount(g, way[idx, 0], self.group_count)
         hz = np.bincount(g, way[idx, 1], self.group_count)
         norm = np.hypot(hx, hz)
@@ -422,15 +428,10 @@ class Crowd:
         out = np.full(self.count, np.nan)
         if not self.group_count:
             return out
-        idx = self._members
-        g = self.group[idx]
-        stand = self.dwell_left[idx] > 0
+        stand = self.dwell_left[self._members] > 0
         if not stand.any():
             return out
-        size = np.bincount(g, minlength=self.group_count).astype(np.float64)
-        p = self.position[idx]
-        cx = np.bincount(g, p[:, 0], self.group_count) / size
-        cz = np.bincount(g, p[:, 1], self.group_count) / size
+        idx, g, p, _, cx, cz = self._group_centres()
         to_x, to_z = cx[g] - p[:, 0], cz[g] - p[:, 1]
         ok = stand & (np.hypot(to_x, to_z) > 0.05)
         out[idx[ok]] = np.arctan2(to_x[ok], to_z[ok])
