@@ -8,6 +8,7 @@ import numpy as np
 
 _LOCK = threading.Lock()
 _K = None
+_C = None
 
 
 def kernels():
@@ -20,6 +21,18 @@ def kernels():
 
                 _K = _kernels
     return _K
+
+
+def crowd_kernels():
+    """The compiled crowd kernels module (:mod:`runtime._crowd_kernels`)."""
+    global _C
+    if _C is None:
+        with _LOCK:
+            if _C is None:
+                from . import _crowd_kernels
+
+                _C = _crowd_kernels
+    return _C
 
 
 def closure(parents, joints) -> np.ndarray:

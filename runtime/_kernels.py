@@ -1,5 +1,6 @@
 """Compiled (numba) twins of the per-frame controllers: path forward kinematics, the
-leg IK of :mod:`runtime.footplant` and the gaze solve of :mod:`runtime.gaze`.
+leg IK of :mod:`runtime.footplant`, the gaze solve of :mod:`runtime.gaze` and the
+skinning palette.
 
 Each kernel is a line-by-line port of the numpy reference it sits beside (the leg IK is
 :func:`motions.ik.solve_two_bone` with :func:`motions.ik.knee_pole`), one loop over
@@ -449,62 +450,15 @@ def gaze(parents, offsets, path, chain, eyes, head, rest, limits, speeds, weight
 
 
 @njit(**opts)
-def grid_knn(px, pz, cell, radius, out_idx, out_d2):
-    """The k nearest other points within ``radius`` of every point (k = out_idx.shape[1]),
-    by a uniform grid of ``cell`` >= radius metres: indices (n where fewer) and squared
-    distances, nearest first (the compiled twin of cKDTree.query with
-    distance_upper_bound)."""
-    n = len(px)
-    k = out_idx.shape[1]
-    r2 = radius * radius
-    minx = px.min()
-    minz = pz.min()
-    gx = np.empty(n, np.int64)
-    gz = np.empty(n, np.int64)
-    nx = 1
-    nz = 1
-    for i in range(n):
-        gx[i] = int((px[i] - minx) / cell)
-        gz[i] = int((pz[i] - minz) / cell)
-        nx = max(nx, gx[i] + 1)
-        nz = max(nz, gz[i] + 1)
-    start = np.zeros(nx * nz + 1, np.int64)
-    for i in range(n):
-        start[gz[i] * nx + gx[i] + 1] += 1
-    for c in range(nx * nz):
-        start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    items = np.empty(n, np.int64)
-    for i in range(n):
-        c = gz[i] * nx + gx[i]
-        items[fill[c]] = i
-        fill[c] += 1
-    for i in range(n):
-        for m in range(k):
-            out_idx[i, m] = n
-            out_d2[i, m] = np.inf
-        for dz in range(-1, 2):
-            z = gz[i] + dz
-            if z < 0 or z >= nz:
-                continue
-            for dx in range(-1, 2):
-                x = gx[i] + dx
-                if x < 0 or x >= nx:
-                    continue
-                c = z * nx + x
-                for s in range(start[c], start[c + 1]):
-                    j = items[s]
-                    if j == i:
-                        continue
-                    ddx = px[j] - px[i]
-                    ddz = pz[j] - pz[i]
-                    d2 = ddx * ddx + ddz * ddz
-                    if d2 >= r2 or d2 >= out_d2[i, k - 1]:
-                        continue
-                    m = k - 1
-                    while m > 0 and out_d2[i, m - 1] > d2:
-                        out_d2[i, m] = out_d2[i, m - 1]
-                        out_idx[i, m] = out_idx[i, m - 1]
-                        m -= 1
-                    out_d2[i, m] = d2
-                    out_idx[i, m] = j
+def bind_multiply(g, inverse_bind, out):
+    """out[n, j] = g[n, j] @ inverse_bind[j] for (N, J, 4, 4) joint matrices and (J, 4, 4)
+    inverse binds: the skinning palette (numpy's matmul spends ~0.2 us on each 4 x 4
+    product, 0.8 ms for 200 characters of 19 joints)."""
+    for n in range(g.shape[0]):
+        for j in range(g.shape[1]):
+            for r in range(4):
+                for c in range(4):
+                    acc = 0.0
+                    for k in range(4):
+                        acc += g[n, j, r, k] * inverse_bind[j, k, c]
+                    out[n, j, r, c] = acc

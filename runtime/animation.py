@@ -299,8 +299,10 @@ def far_clip(weights: np.ndarray, band_weights: np.ndarray, jumping: np.ndarray 
     """(N,) baked clip index of :meth:`LocomotionClips.baked_clips` for far characters:
     0 idle (walk weight under ``idle_below``), 1 + the nearest band, or the last (jump)."""
     w = np.asarray(weights, np.float64)[:, :3]
-    bw = band_weights[:, :3]
-    d = ((w[:, None, :] - bw[None]) ** 2).sum(axis=2)
+    bw = np.asarray(band_weights, np.float64)[:, :3]
+    # |w - b|^2 = |w|^2 - 2 w.b + |b|^2: the nearest band by one small matrix product
+    # (a sum over a length-3 axis of an (N, B, 3) array costs ten times as much in numpy)
+    d = (bw * bw).sum(axis=1) - 2.0 * (w @ bw.T)
     idx = 1 + np.argmin(d, axis=1)
     idx = np.where(w[:, 1] + w[:, 2] < idle_below, 0, idx)
     if jumping is not None:

@@ -168,7 +168,9 @@ class Crowd:
         #: crowd's progress, not the jostle of a jam
         self.mean_velocity = np.zeros((n, 2))
         self._set_groups(group)
-        #: neighbour search: "numba" (compiled grid) or "kdtree" (scipy)
+        #: "numba": compiled kernels for the neighbour search, the neighbour terms of the
+        #: steering and the overlap projection (the default); "kdtree": scipy's tree and
+        #: numpy, the reference they are tested against. The same result.
         self.backend = "numba"
 
     @property
@@ -245,6 +247,15 @@ class Crowd:
         out = np.zeros((self.count, 2))
         if not self.group_count or s.group_strength <= 0:
             return out
+        if self.backend == "numba":
+            from ._fast import crowd_kernels
+
+            c = np.ascontiguousarray
+            crowd_kernels().group_slots(self._members, self.group[self._members], self.group_count,
+                                        c(self.position[:, 0]), c(self.position[:, 1]), c(way[:, 0]),
+                                        c(way[:, 1]), self.dwell_left, self.desired_speed,
+                                        float(s.group_spacing), float(s.group_strength), out)
+            return out
         idx, g, p, size, cx, cz = self._group_centres()
         hx = np.bincount(g, way[idx, 0], self.group_count)
         hz = np.bincount(g, way[idx, 1], self.group_count)
@@ -299,7 +310,7 @@ class Crowd:
             j = np.empty((n, k), np.int64)
             d2 = np.empty((n, k))
             p = self.position
-            _fast.kernels().grid_knn(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]),
+            _fast.crowd_kernels().grid_knn(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]),
                                      float(s.sensing_radius), float(s.sensing_radius), j, d2)
         else:
             tree = cKDTree(self.position)
@@ -325,10 +336,15 @@ class Crowd:
         # goal seeking (new goals for agents that arrived)
         dist, way = self._way_to_goals(dt)
         speed = self._group_pace(self.desired_speed) * np.minimum(1.0, dist / s.arrive_distance)
+        fast = None
         if n > 1:
             _, j, valid = self._neighbours()
             self.neighbours = (j, valid)
-            if s.headway_time > 0:
+            if self.backend == "numba":
+                fast = self._neighbour_terms(way, j, valid)
+                if s.headway_time > 0:
+                    speed = np.minimum(speed, fast[:, 4] / s.headway_time)
+            elif s.headway_time > 0:
                 speed = np.minimum(speed, self._headway_speed(way, j, valid))
         want = way * speed[:, None] + self._keep_together(way)
         # wandering
@@ -339,7 +355,13 @@ class Crowd:
         want += roam[:, None] * np.stack([np.sin(wa), np.cos(wa)], 1)
         # predictive avoidance and separation with the nearest neighbours (component
         # arrays: reductions over a length-2 axis are slow in numpy)
-        if n > 1:
+        if fast is not None:
+            want[:, 0] += fast[:, 0]
+            want[:, 1] += fast[:, 1]
+            if s.pass_right:
+                want[:, 0] += fast[:, 2]
+                want[:, 1] += fast[:, 3]
+        elif n > 1:
             px, pz, vx, vz = p[:, 0], p[:, 1], v[:, 0], v[:, 1]
             xx = px[j] - px[:, None]                               # (N, K) to neighbour
             xz = pz[j] - pz[:, None]
@@ -391,6 +413,22 @@ class Crowd:
         top = np.maximum(self.desired_speed * 1.25, 0.3)
         norm = np.hypot(want[:, 0], want[:, 1])
         return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
+
+    def _neighbour_terms(self, way: np.ndarray, j: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """(N, 5) the neighbour terms of :meth:`desired_velocity` by the compiled kernel
+        (:func:`runtime._crowd_kernels.steer_neighbours`): avoidance and separation
+        (x, z), passing on the right (x, z) and the headway room (metres)."""
+        from ._fast import crowd_kernels
+
+        s = self.settings
+        p, v = self.position, self.velocity
+        prm = np.array([s.time_horizon, s.avoid_strength, s.personal_space, s.separation_strength,
+                        float(s.pass_right), 1.0 if s.headway_time > 0 else 0.0])
+        out = np.empty((self.count, 5))
+        c = np.ascontiguousarray
+        crowd_kernels().steer_neighbours(c(p[:, 0]), c(p[:, 1]), c(v[:, 0]), c(v[:, 1]), self.radius,
+                                         c(j), c(valid), c(way[:, 0]), c(way[:, 1]), prm, out)
+        return out
 
     def oncoming(self, within: float = 5.0, cone: float = math.radians(40.0), which=None) -> np.ndarray:
         """(N,) for each agent the nearest neighbour (of the last steering step's, so
@@ -562,12 +600,21 @@ class Crowd:
         if n < 2:
             return 0
         rmax = float(self.radius.max())
-        tree = getattr(self, "_tree", None)
-        if tree is None or tree.n != n:
-            tree = cKDTree(self.position)
-        # the tree may be from this frame's steering, before the agents moved: a margin
-        # of 0.4 m covers a frame's travel even at 12 m/s and 30 fps
-        pairs = tree.query_pairs(2 * rmax + 0.4, output_type="ndarray")
+        if self.backend == "numba":
+            from ._fast import crowd_kernels
+
+            kern = crowd_kernels()
+            p = self.position
+            pairs = kern.near_pairs(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]),
+                                    2 * rmax + 0.4)
+        else:
+            kern = None
+            tree = getattr(self, "_tree", None)
+            if tree is None or tree.n != n:
+                tree = cKDTree(self.position)
+            # the tree may be from this frame's steering, before the agents moved: a margin
+            # of 0.4 m covers a frame's travel even at 12 m/s and 30 fps
+            pairs = tree.query_pairs(2 * rmax + 0.4, output_type="ndarray")
         self._tree = None
         if len(pairs) == 0:
             self._clamp()
@@ -579,7 +626,18 @@ class Crowd:
         # in every pass, so that the two constraints hold together.
         near_obstacle = self._near_obstacles(0.5)
         first = 0
+        work = (np.empty(n), np.empty(n), np.empty(n)) if kern is not None else None
         for it in range(max(s.projection_iterations, 1)):
+            if kern is not None and self.position.flags.c_contiguous:
+                over = kern.overlap_pass(self.position, i0, j0, rsum, *work)
+                if over >= 0:             # -1: a pair coincides; this pass in numpy
+                    if it == 0:
+                        first = over
+                    if not over:
+                        break
+                    self._clamp()
+                    self._leave_obstacles(near_obstacle)
+                    continue
             x = self.position[j0] - self.position[i0]
             d = np.hypot(x[:, 0], x[:, 1])
             pen = rsum - d

@@ -126,6 +126,8 @@ class Locomotion:
             self._jump[i, :len(c.jump_disp)] = c.jump_disp
             self._jump[i, len(c.jump_disp):] = c.jump_disp[-1]
         self.last_displacement = np.zeros((n, 2))
+        #: "numba" (a compiled kernel, the default) or "numpy" (the reference); the same result
+        self.backend = "numba"
 
     @property
     def count(self) -> int:
@@ -208,14 +210,53 @@ class Locomotion:
         vd = np.asarray(desired_velocity, np.float64)
         if vd.shape != (n, 2):
             raise LocomotionError(f"desired_velocity: expected ({n}, 2), got {vd.shape}")
-        s = self.settings
-        want = np.hypot(vd[:, 0], vd[:, 1])
-        moving = want > 1e-3
-        turn_to = None
+        f = None
         if facing is not None:
             f = np.asarray(facing, np.float64)
             if f.shape != (n,):
                 raise LocomotionError(f"facing: expected ({n},) headings, got {f.shape}")
+        if self.backend == "numba":
+            return self._update_numba(dt, vd, f)
+        return self._update_numpy(dt, vd, f)
+
+    def _update_numba(self, dt, vd, f):
+        """:meth:`update` by the compiled kernel (:func:`runtime._crowd_kernels.locomotion_step`)."""
+        from ._fast import crowd_kernels
+
+        s = self.settings
+        if not hasattr(self, "_prm"):
+            self._prm = np.array([s.acceleration, s.deceleration, s.max_speed, s.turn_rate_idle,
+                                  s.turn_rate_run, s.turn_gain, s.yaw_acceleration, s.jump_fade_in,
+                                  s.jump_fade_out], np.float64)
+        n = self.count
+        vd = np.ascontiguousarray(vd)
+        use = f is not None
+        f = np.ascontiguousarray(f) if use else np.empty(0)
+        for k in ("heading", "yaw_rate", "speed", "phase", "idle_time", "jump_time"):
+            a = getattr(self, k)
+            if not (a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64):
+                setattr(self, k, np.array(a, np.float64))        # the kernel writes in place
+        p = self.position                 # may be shared (CrowdScene's crowd moves with it)
+        if not (p.flags.c_contiguous and p.flags.writeable and p.dtype == np.float64):
+            return self._update_numpy(dt, vd, None if not use else f)
+        disp = np.empty((n, 2))
+        crowd_kernels().locomotion_step(
+            dt, vd, f, use, self._prm, self.kind_of, self.walk_speed, self.run_speed, self.stride,
+            self.turn_walk, self.jump_duration, self._disp_flat, self.m, self._stride3, self._jump,
+            self._jump_fps, self._jump_len, self.heading, self.yaw_rate, self.speed, self.phase,
+            self.idle_time, self.jump_time, self.position, disp)
+        self.last_displacement = disp
+        self.time += dt
+        return disp
+
+    def _update_numpy(self, dt, vd, f):
+        """:meth:`update` in numpy: the reference the compiled kernel is tested against."""
+        n = self.count
+        s = self.settings
+        want = np.hypot(vd[:, 0], vd[:, 1])
+        moving = want > 1e-3
+        turn_to = None
+        if f is not None:
             turn_to = np.isfinite(f) & (want < 0.5)
             moving &= ~turn_to
         err = np.where(moving, _wrap(np.arctan2(vd[:, 0], vd[:, 1]) - self.heading), 0.0)

@@ -38,7 +38,7 @@ from .footplant import FootPlanter, FootPlantSettings, yaw_rotate
 from .gaze import GazeController, GazeRig
 from .locomotion import Locomotion, LocomotionSettings
 from .navigation import Navigation, NavigationError, SceneLayout, box_mesh, cylinder_mesh, spread_waypoints
-from .skinning import instance_matrices
+from .skinning import instance_matrices, skinning_matrices
 
 
 class SceneError(ValueError):
@@ -499,7 +499,7 @@ class CrowdScene:
                 g = self.fks[ki](rot, root)
                 te = time.perf_counter()
                 tm["fk"] += te - td
-                d["bones"] = np.matmul(g, kind.avatar.mesh.inverse_bind)
+                d["bones"] = skinning_matrices(g, kind.avatar.mesh.inverse_bind)
                 tm["bones"] += time.perf_counter() - te
             tf = time.perf_counter()
             if len(fi):

@@ -30,13 +30,27 @@ MATRIX_TEXTURE_WIDTH = 4095
 MATRICES_PER_ROW = MATRIX_TEXTURE_WIDTH // TEXELS_PER_MATRIX
 
 
-def skinning_matrices(global_transforms, inverse_bind) -> np.ndarray:
-    """(..., J, 4, 4) float32 bone matrices ``G @ inverse_bind`` (broadcast over ...)."""
-    g = np.asarray(global_transforms, np.float64)
+def skinning_matrices(global_transforms, inverse_bind, backend: str = "numba") -> np.ndarray:
+    """(..., J, 4, 4) float32 bone matrices ``G @ inverse_bind`` (broadcast over ...),
+    products in float64. backend: "numba" (a compiled loop, :func:`runtime._kernels.bind_multiply`:
+    numpy's matmul costs ~0.2 us per 4 x 4 product, most of a millisecond a frame for
+    200 characters) or "numpy" (``np.matmul``)."""
+    g = np.asarray(global_transforms)
     ib = np.asarray(inverse_bind, np.float64)
-    if g.shape[-3:] != ib.shape:
+    if g.shape[-3:] != ib.shape or ib.shape[-2:] != (4, 4):
         raise SkinningError(f"global transforms {g.shape} do not match inverse bind matrices {ib.shape}")
-    return np.matmul(g, ib).astype(np.float32)
+    if backend == "numpy":
+        return np.matmul(np.asarray(g, np.float64), ib).astype(np.float32)
+    if backend != "numba":
+        raise SkinningError(f"backend {backend!r}: expected 'numba' or 'numpy'")
+    from ._fast import kernels
+
+    flat = np.ascontiguousarray(g.reshape((-1,) + ib.shape))
+    if flat.dtype not in (np.float32, np.float64):
+        flat = flat.astype(np.float64)
+    out = np.empty(flat.shape, np.float32)
+    kernels().bind_multiply(flat, np.ascontiguousarray(ib), out)
+    return out.reshape(g.shape)
 
 
 def pose_bones(skeleton: Skeleton, inverse_bind, rotations, root_translation=None) -> np.ndarray:
