@@ -462,3 +462,107 @@ def bind_multiply(g, inverse_bind, out):
                     for k in range(4):
                         acc += g[n, j, r, k] * inverse_bind[j, k, c]
                     out[n, j, r, c] = acc
+
+
+@njit(**opts)
+def _smooth(x):
+    x = clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+@njit(**opts)
+def plant_feet(idx, frame, dt, prm, hip, knee, ank_m, ank_w, h_foot, origin, heading, contact,
+               locked, lock, offset, release, pelvis, weight, last_frame, out_target, out_tm, out_pelvis,
+               out_w):
+    """Steps 1-4 of :meth:`runtime.footplant.FootPlanter.solve` for the characters ``idx``
+    (n,): the feet's locks and fading offsets (state arrays over all N characters, in
+    place), the world ankle targets (n, 2, 3), the targets in model space, the pelvis
+    drop and the IK's fade-in weight. hip, knee, ank_m: (n, 2, 3) model-space leg
+    joints; ank_w: the animated ankles in the world; h_foot: (n, 2) ground height
+    under them. prm: (lock_threshold, max_lock_distance, release_time, reach,
+    pelvis_rise, blend_in, cos of the largest knee angle)."""
+    threshold, max_lock, release_time, reach_share, rise, blend_in, cos_knee = (
+        prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6])
+    fall = math.exp(-dt / rise)
+    for a in range(len(idx)):
+        i = idx[a]
+        if last_frame[i] != frame - 1:                       # (re)start
+            for f in range(2):
+                locked[i, f] = False
+                release[i, f] = 0.0
+                for c in range(3):
+                    offset[i, f, c] = 0.0
+            pelvis[i] = 0.0
+            weight[i] = 0.0
+        last_frame[i] = frame
+        c_h = math.cos(-heading[a])
+        s_h = math.sin(-heading[a])
+        need = -np.inf
+        for f in range(2):
+            anim0 = ank_w[a, f, 0]
+            anim1 = ank_w[a, f, 1] + (h_foot[a, f] - origin[a, 1])
+            anim2 = ank_w[a, f, 2]
+            sm = _smooth(release[i, f])
+            shown0 = anim0 + offset[i, f, 0] * sm
+            shown1 = anim1 + offset[i, f, 1] * sm
+            shown2 = anim2 + offset[i, f, 2] * sm
+            on = contact[a, f] > threshold
+            drift = math.hypot(lock[i, f, 0] - anim0, lock[i, f, 2] - anim2)
+            was = locked[i, f]
+            release_now = was and (not on or drift > max_lock)
+            start = on and not was and not release_now
+            if release_now:                    # unlock: carry the difference as a fading offset
+                offset[i, f, 0] = lock[i, f, 0] - anim0
+                offset[i, f, 1] = lock[i, f, 1] - anim1
+                offset[i, f, 2] = lock[i, f, 2] - anim2
+                release[i, f] = 1.0
+            else:
+                release[i, f] = max(release[i, f] - dt / release_time, 0.0)
+            locked[i, f] = (was and not release_now) or start
+            if start:
+                lock[i, f, 0] = shown0
+                lock[i, f, 1] = shown1
+                lock[i, f, 2] = shown2
+                release[i, f] = 0.0
+                for c in range(3):
+                    offset[i, f, c] = 0.0
+            if locked[i, f]:
+                t0, t1, t2 = lock[i, f, 0], lock[i, f, 1], lock[i, f, 2]
+            else:
+                sm = _smooth(release[i, f])
+                t0 = anim0 + offset[i, f, 0] * sm
+                t1 = anim1 + offset[i, f, 1] * sm
+                t2 = anim2 + offset[i, f, 2] * sm
+            out_target[a, f, 0] = t0
+            out_target[a, f, 1] = t1
+            out_target[a, f, 2] = t2
+            # the target in model space
+            x = t0 - origin[a, 0]
+            z = t2 - origin[a, 2]
+            m0 = c_h * x + s_h * z
+            m1 = t1 - origin[a, 1]
+            m2 = -s_h * x + c_h * z
+            out_tm[a, f, 0] = m0
+            out_tm[a, f, 1] = m1
+            out_tm[a, f, 2] = m2
+            # the pelvis drop so that this leg reaches
+            u0 = knee[a, f, 0] - hip[a, f, 0]
+            u1 = knee[a, f, 1] - hip[a, f, 1]
+            u2 = knee[a, f, 2] - hip[a, f, 2]
+            l1 = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+            u0 = ank_m[a, f, 0] - knee[a, f, 0]
+            u1 = ank_m[a, f, 1] - knee[a, f, 1]
+            u2 = ank_m[a, f, 2] - knee[a, f, 2]
+            l2 = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+            reach = reach_share * math.sqrt(max(l1 ** 2 + l2 ** 2 - 2 * l1 * l2 * cos_knee, 0.0))
+            v = hip[a, f, 1] - m1
+            r = math.hypot(hip[a, f, 0] - m0, hip[a, f, 2] - m2)
+            nd = v - math.sqrt(max(reach ** 2 - r ** 2, 0.0)) if r < reach else v
+            need = max(need, nd)
+        need = max(need, 0.0)
+        p = max(need, pelvis[i] * fall + need * (1 - fall))
+        pelvis[i] = p
+        out_pelvis[a] = p
+        w = min(weight[i] + dt / blend_in, 1.0)
+        weight[i] = w
+        out_w[a] = w

@@ -129,6 +129,11 @@ class FootPlanter:
         #: world ankle targets of the last solve (n, 2, 3), for tests and debugging
         self.last_targets = np.zeros((0, 2, 3))
 
+    def _prm(self) -> np.ndarray:
+        s = self.settings
+        return np.array([s.lock_threshold, s.max_lock_distance, s.release_time, s.reach, s.pelvis_rise,
+                         s.blend_in, np.cos(np.radians(175.0))])
+
     def step(self) -> None:
         """Mark a new frame (characters not solved in the previous frame restart)."""
         self.frame += 1
@@ -178,6 +183,23 @@ class FootPlanter:
             hip, knee, ank_m = gpos[:, legs[:, 0]], gpos[:, legs[:, 1]], gpos[:, legs[:, 2]]
         ank_w = origin[:, None] + yaw_rotate(heading[:, None], ank_m)
         h_foot = height(ank_w[..., 0], ank_w[..., 2])
+        if backend == "numba":
+            target, t_m = np.empty((n, 2, 3)), np.empty((n, 2, 3))
+            pelvis, w = np.empty(n), np.empty(n)
+            def c(a):
+                return np.ascontiguousarray(a, np.float64)
+
+            k.plant_feet(idx, self.frame, float(dt), self._prm(), c(hip), c(knee), c(ank_m), c(ank_w),
+                         c(h_foot), c(origin), c(heading), c(contact),
+                         self.locked, self.lock, self.offset, self.release, self.pelvis, self.weight,
+                         self.last_frame, target, t_m, pelvis, w)
+            self.last_targets = target
+            out = rot.copy()
+            k.leg_ik(rig["parents"], rig["offsets"], rig["path"], legs, rig["rest_hip"], _FORWARD, out,
+                     np.ascontiguousarray(root), t_m, pelvis, w,
+                     float(np.radians(10.0)), float(np.radians(175.0)))
+            root[:, 1] -= pelvis * w
+            return out, root
         anim = ank_w.copy()
         anim[..., 1] += h_foot - origin[:, None, 1]
         # (re)start characters that were not solved last frame
@@ -224,13 +246,6 @@ class FootPlanter:
         self.pelvis[idx] = pelvis
         w = np.minimum(self.weight[idx] + dt / s.blend_in, 1.0)
         self.weight[idx] = w
-        if backend == "numba":
-            out = rot.copy()
-            k.leg_ik(rig["parents"], rig["offsets"], rig["path"], legs, rig["rest_hip"], _FORWARD, out,
-                     np.ascontiguousarray(root), np.ascontiguousarray(t_m), pelvis, w,
-                     float(np.radians(10.0)), float(np.radians(175.0)))
-            root[:, 1] -= pelvis * w
-            return out, root
         drop = np.zeros((n, 1, 3))
         drop[:, 0, 1] = -pelvis
         root[:, 1] -= pelvis

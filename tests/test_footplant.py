@@ -132,24 +132,36 @@ def test_pelvis_drops_for_a_step_down(clips):
 
 
 def test_compiled_equals_reference(clips):
+    # 40 characters walking on a slope for a second and a half: feet land, lock, lift
+    # and fade out; characters leave the near set and come back (a restart); both
+    # backends from the same start, compared every frame, poses and state.
     rng = np.random.default_rng(3)
     n = 40
     ph = rng.random(n)
     w = np.zeros((n, 4))
     w[:, 1] = 1.0
-    rot, root = clips.sample(ph, np.zeros(n), np.zeros(n), w)
-    rot, root = rot.astype(np.float64), root.astype(np.float64)
     a, b = FootPlanter(n), FootPlanter(n)
-    idx = np.arange(n)
     origin = np.c_[rng.normal(size=n), np.zeros(n), rng.normal(size=n)]
     heading = rng.uniform(-np.pi, np.pi, n)
-    contact = clips.contacts(ph, np.zeros(n), w)
     ground = HeightField.plane(0.1, -0.05)
-    for _ in range(12):
+    released = 0
+    for f in range(45):
+        idx = np.arange(n) if f % 15 else np.arange(0, n, 2)      # odd ones leave and come back
+        rot, root = clips.sample(ph[idx], np.zeros(len(idx)), np.zeros(len(idx)), w[idx])
+        rot, root = rot.astype(np.float64), root.astype(np.float64)
+        contact = clips.contacts(ph[idx], np.zeros(len(idx)), w[idx])
         a.step()
         b.step()
-        ra, qa = a.solve(clips, idx, rot, root, origin, heading, contact, ground.height, backend="numpy")
-        rb, qb = b.solve(clips, idx, rot, root, origin, heading, contact, ground.height, backend="numba")
-        origin[:, 2] += 0.01
-    assert np.abs(ra - rb).max() < 1e-9
-    assert np.abs(qa - qb).max() < 1e-12
+        was = a.locked.copy()
+        ra, qa = a.solve(clips, idx, rot, root, origin[idx], heading[idx], contact, ground.height,
+                         backend="numpy")
+        rb, qb = b.solve(clips, idx, rot, root, origin[idx], heading[idx], contact, ground.height,
+                         backend="numba")
+        assert np.abs(ra - rb).max() < 1e-9 and np.abs(qa - qb).max() < 1e-12
+        assert np.abs(a.last_targets - b.last_targets).max() < 1e-12
+        for k in ("locked", "lock", "offset", "release", "pelvis", "weight", "last_frame"):
+            assert np.abs(getattr(a, k).astype(float) - getattr(b, k).astype(float)).max() < 1e-12, k
+        released += int((was & ~a.locked).sum())
+        ph = (ph + 1.2 / 30) % 1.0
+        origin[:, 2] += 0.04
+    assert released > 20 and a.locked.any() and (a.release > 0).any()
