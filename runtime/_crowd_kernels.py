@@ -8,7 +8,9 @@ Each kernel is a line-by-line port of the numpy reference it replaces, one loop 
 characters (or pairs), written by hand because no library does these steps: numpy
 spends a few microseconds on each of the ~100 small array operations the references
 make per frame, so 1,000 characters cost milliseconds there and a tenth of one here.
-Tests run both and compare (``tests/test_crowd_kernels.py``). Imported on first use,
+The loops over characters whose iterations are independent (the locomotion step, the
+neighbour search and terms) run on numba's threads. Tests run both and compare
+(``tests/test_crowd_kernels.py``). Imported on first use,
 compiled once and cached on disk.
 """
 
@@ -17,7 +19,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 from motions.kinematics import quiet_numba_tbb
 
@@ -63,7 +65,7 @@ def _jump_table(jump, fps, length, kind, t, c):
     return jump[kind, i, c] * (1.0 - a) + jump[kind, i1, c] * a
 
 
-@njit(**opts)
+@njit(parallel=True, **opts)
 def locomotion_step(dt, vd, facing, use_facing, prm, kind_of, walk_speed, run_speed, stride, turn_walk,
                     jump_duration, disp, m, stride3, jump, jump_fps, jump_len,
                     heading, yaw_rate, speed, phase, idle_time, jump_time, position, out_disp):
@@ -75,7 +77,7 @@ def locomotion_step(dt, vd, facing, use_facing, prm, kind_of, walk_speed, run_sp
     acc, dec, max_speed, rate_idle, rate_run, gain, yaw_acc, fade_in, fade_out = (
         prm[0], prm[1], prm[2], prm[3], prm[4], prm[5], prm[6], prm[7], prm[8])
     n = len(kind_of)
-    for i in range(n):
+    for i in prange(n):
         vx = vd[i, 0]
         vz = vd[i, 1]
         want = math.hypot(vx, vz)
@@ -161,7 +163,7 @@ def locomotion_step(dt, vd, facing, use_facing, prm, kind_of, walk_speed, run_sp
         out_disp[i, 1] = oz
 
 
-@njit(**opts)
+@njit(parallel=True, **opts)
 def steer_neighbours(px, pz, vx, vz, radius, j, valid, ex, ez, prm, out):
     """The neighbour terms of :meth:`runtime.crowd.Crowd.desired_velocity` for every
     agent, to ``out`` (N, 5): the summed predictive avoidance and separation (m/s, x
@@ -171,7 +173,7 @@ def steer_neighbours(px, pz, vx, vz, radius, j, valid, ex, ez, prm, out):
     personal_space, separation_strength, pass_right, headway on (1/0))."""
     horizon, avoid, personal, separation, pass_right, headway = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
     n, k = j.shape
-    for i in range(n):
+    for i in prange(n):
         ax = 0.0
         az = 0.0
         strength = 0.0
@@ -268,7 +270,7 @@ def cells_around(gx, gz, nx, nz, out):
     return m
 
 
-@njit(**opts)
+@njit(parallel=True, **opts)
 def grid_knn(px, pz, cell, radius, out_idx, out_d2):
     """The k nearest other points within ``radius`` of every point (k = out_idx.shape[1]),
     by a uniform grid of ``cell`` >= radius metres: indices (n where fewer) and squared
@@ -278,8 +280,8 @@ def grid_knn(px, pz, cell, radius, out_idx, out_d2):
     k = out_idx.shape[1]
     r2 = radius * radius
     gx, gz, nx, nz, start, items = uniform_grid(px, pz, cell)
-    cells = np.empty(9, np.int64)
-    for i in range(n):
+    for i in prange(n):
+        cells = np.empty(9, np.int64)
         for m in range(k):
             out_idx[i, m] = n
             out_d2[i, m] = np.inf
