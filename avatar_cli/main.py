@@ -1021,8 +1021,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "be one cycle (import with --trim A:B --loop)")
     s.add_argument("--motions", dest="motions_dir", help="folder of imported motions (default "
                    "$AVATAR_MOTIONS or ./avatar-motions)")
-    s.add_argument("--scene", help="a scene file (JSON): obstacles (circles, boxes), waypoints, bounds; "
-                                   "the crowd walks between the waypoints around the obstacles")
+    s.add_argument("--scene", help="a scene file (JSON): obstacles (circles, boxes), waypoints, bounds, "
+                                   "movers (carts on paths); the crowd walks between the waypoints around "
+                                   "the obstacles and steps aside from the movers")
     s.add_argument("--groups", type=float, metavar="SHARE",
                    help="share of the people walking in groups of 2-4 (together, abreast, talking; "
                         "default 0.5; 0: everyone alone)")

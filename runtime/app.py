@@ -313,7 +313,8 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
         world = CrowdScene(pop, settings, seed=seed, ground=ground)
         layout = settings.layout
         where = "" if layout is None else \
-            f" among {layout.obstacles.count} obstacles, {len(world.navigation.waypoints)} waypoints"
+            f" among {layout.obstacles.count} obstacles, {len(world.navigation.waypoints)} waypoints" + \
+            (f", {layout.movers.count} movers" if layout.movers is not None else "")
         together = f", {world.crowd.group_count} groups" if world.crowd.group_count else ""
         print(f"crowd: {pop.count} characters of {len(pop.kinds)} avatars from {source}{where}{together}",
               file=sys.stderr)
@@ -350,7 +351,8 @@ def crowd(library=None, count: int = 100, seed: int = 0, window: bool = False, r
     out.update(count=pop.count, kinds=len(pop.kinds), source=source, obstacles=obstacles,
                goals_reached=int(world.crowd.goals_reached.sum()), groups=world.crowd.group_count,
                update_ms=statistics.median(upd) if upd else 0.0, camera=last.get("camera"),
-               positions=world.origin.copy() if hasattr(world, "origin") else None)
+               positions=world.origin.copy() if hasattr(world, "origin") else None,
+               movers=world.movers.at(world.time) if world.movers is not None else None)
     return out
 
 

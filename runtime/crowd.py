@@ -82,6 +82,10 @@ class SteeringSettings:
     group_spacing: metres between neighbours of a group walking abreast.
     group_strength: m/s of pull per metre a group member is from its place in the
         group's line (0: members share goals and pace but keep no formation).
+    mover_strength: the avoidance of moving obstacles (:mod:`runtime.movers`) as a
+        multiple of ``avoid_strength``: an agent that would touch one within
+        ``time_horizon`` steps aside from its path, the whole way (a mover does not
+        yield); 0: bodies are only pushed out of movers by the overlap projection.
     """
 
     bounds: tuple | None = (-20.0, -20.0, 20.0, 20.0)
@@ -103,6 +107,7 @@ class SteeringSettings:
     group_spacing: float = 0.8
     group_strength: float = 1.0
     headway_time: float = 0.4
+    mover_strength: float = 2.0
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -117,6 +122,8 @@ class SteeringSettings:
             raise CrowdError("group_spacing must be > 0 and group_strength >= 0")
         if not self.headway_time >= 0:
             raise CrowdError(f"headway_time {self.headway_time}: expected seconds >= 0")
+        if not self.mover_strength >= 0:
+            raise CrowdError(f"mover_strength {self.mover_strength}: expected >= 0")
 
 
 class Crowd:
@@ -127,6 +134,8 @@ class Crowd:
     navigation: a :class:`runtime.navigation.Navigation` (obstacles, waypoint flow
     fields): goals are then its waypoints (``goal`` is ignored), each agent heading to
     ``waypoint`` (N,).
+    movers: a :class:`runtime.movers.Movers` (carts, vehicles): agents step aside from
+    their paths and are never left inside one.
     group: (N,) int, the group each agent walks in (friends, a family; -1: alone).
     A group shares its goals (when one member arrives, all go on to the next together,
     and stand at a waypoint as long), walks at its slowest member's pace, and keeps
@@ -138,7 +147,7 @@ class Crowd:
 
     def __init__(self, position, radius=0.3, desired_speed=1.3, goal=None,
                  settings: SteeringSettings = SteeringSettings(), seed: int = 0, navigation=None,
-                 group=None):
+                 group=None, movers=None):
         p = np.array(position, np.float64)
         if p.ndim != 2 or p.shape[1] != 2:
             raise CrowdError(f"position: expected (N, 2) x, z, got {p.shape}")
@@ -168,6 +177,10 @@ class Crowd:
         #: crowd's progress, not the jostle of a jam
         self.mean_velocity = np.zeros((n, 2))
         self._set_groups(group)
+        #: moving obstacles (:class:`runtime.movers.Movers`) or None, placed at :attr:`time`
+        self.movers = movers if movers is not None and movers.count else None
+        #: seconds simulated (desired_velocity advances it): where the movers are
+        self.time = 0.0
         #: "numba": compiled kernels for the neighbour search, the neighbour terms of the
         #: steering and the overlap projection (the default); "kdtree": scipy's tree and
         #: numpy, the reference they are tested against. The same result.
@@ -326,6 +339,8 @@ class Crowd:
         last values given."""
         s = self.settings
         n = self.count
+        t0 = self.time
+        self.time += float(dt)
         if n == 0:
             return np.zeros((0, 2))
         if heading is not None:
@@ -404,6 +419,8 @@ class Crowd:
                 sd, nrm = self.navigation.obstacles.signed_distance(p[close])
                 pen = np.maximum(reach[close] - sd, 0.0)
                 want[close] += s.separation_strength * pen[:, None] * nrm
+        if self.movers is not None:
+            self._avoid_movers(t0, want)
         # soft walls
         if s.bounds is not None:
             b0 = np.array(s.bounds[:2])
@@ -413,6 +430,55 @@ class Crowd:
         top = np.maximum(self.desired_speed * 1.25, 0.3)
         norm = np.hypot(want[:, 0], want[:, 1])
         return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
+
+    def _near_movers(self, t: float, margin: float) -> np.ndarray:
+        """Indices of the agents that may be within ``margin`` metres of a mover at
+        time ``t`` (from its centre and its reach)."""
+        st = self.movers.at(t)
+        d = np.hypot(self.position[:, None, 0] - st.position[None, :, 0],
+                     self.position[:, None, 1] - st.position[None, :, 1])
+        return np.flatnonzero((d - self.movers.reach[None] - self.radius[:, None] < margin).any(axis=1))
+
+    def _avoid_movers(self, t: float, want: np.ndarray) -> None:
+        """Add to ``want`` (N, 2) the steering away from the movers at time ``t``: a push
+        aside from each one's path, growing as the predicted collision nears (the
+        agents' own rule, but all of it the agent's to make), and the personal space
+        kept from its surface."""
+        s = self.settings
+        close = self._near_movers(t, s.sensing_radius)
+        if not len(close):
+            return
+        p, v, r = self.position[close], self.velocity[close], self.radius[close]
+        if s.mover_strength > 0:
+            tau, sep = self.movers.time_to_collision(t, p, v, r, s.time_horizon)
+            hit = np.isfinite(tau)
+            if hit.any():
+                # aside: the separation at impact across the relative velocity; head on,
+                # the agent's offset now across it, and failing that its right
+                st = self.movers.at(t)
+                w = v[:, None, :] - st.velocity[None]
+                u = w / np.maximum(np.hypot(w[..., 0], w[..., 1]), 1e-9)[..., None]
+                x = p[:, None, :] - st.position[None]
+                side = sep - (sep * u).sum(-1, keepdims=True) * u
+                now = x - (x * u).sum(-1, keepdims=True) * u
+                right = np.stack([-u[..., 1], u[..., 0]], -1)
+                length = np.hypot(side[..., 0], side[..., 1])[..., None]
+                side = np.where(length > 0.05, side, np.where(
+                    np.hypot(now[..., 0], now[..., 1])[..., None] > 0.05, now, right))
+                side /= np.maximum(np.hypot(side[..., 0], side[..., 1]), 1e-9)[..., None]
+                th = np.where(hit, tau, s.time_horizon)
+                mag = np.where(hit, (s.time_horizon - th) / (s.time_horizon * np.maximum(th, 0.2)), 0.0)
+                want[close] += s.avoid_strength * s.mover_strength * (mag[..., None] * side).sum(axis=1)
+        sd, nrm = self.movers.obstacles(t).signed_distance(p)
+        pen = np.maximum(r + s.personal_space - sd, 0.0)
+        want[close] += s.separation_strength * pen[:, None] * nrm
+
+    def mover_depth(self) -> np.ndarray:
+        """(N,) metres each body reaches into a mover now (0 outside all of them)."""
+        if self.movers is None:
+            return np.zeros(self.count)
+        sd, _ = self.movers.obstacles(self.time).signed_distance(self.position)
+        return np.maximum(self.radius - sd, 0.0)
 
     def _neighbour_terms(self, way: np.ndarray, j: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """(N, 5) the neighbour terms of :meth:`desired_velocity` by the compiled kernel
@@ -598,6 +664,7 @@ class Crowd:
         s = self.settings
         n = self.count
         if n < 2:
+            self._leave_obstacles(self._near_obstacles(0.0))
             return 0
         rmax = float(self.radius.max())
         if self.backend == "numba":
@@ -668,21 +735,28 @@ class Crowd:
 
     def _near_obstacles(self, margin: float) -> np.ndarray:
         """Indices of the bodies that may be within ``margin`` of a static obstacle
-        (:meth:`runtime.navigation.Navigation.near_obstacles`)."""
-        if self.navigation is None or not self.navigation.obstacles.count:
-            return np.zeros(0, np.int64)
-        reach = float(self.radius.max()) + margin
-        return np.flatnonzero(self.navigation.near_obstacles(self.position, reach))
+        (:meth:`runtime.navigation.Navigation.near_obstacles`) or of a mover now."""
+        idx = np.zeros(0, np.int64)
+        if self.navigation is not None and self.navigation.obstacles.count:
+            reach = float(self.radius.max()) + margin
+            idx = np.flatnonzero(self.navigation.near_obstacles(self.position, reach))
+        if self.movers is not None:
+            idx = np.union1d(idx, self._near_movers(self.time, margin))
+        return idx
 
     def _leave_obstacles(self, which: np.ndarray | None = None) -> None:
         """Move the bodies ``which`` (indices; default all) that overlap a static obstacle
-        onto its surface."""
-        if self.navigation is None or not self.navigation.obstacles.count:
-            return
+        or a mover onto its surface."""
         idx = np.arange(self.count) if which is None else which
         if not len(idx):
             return
-        sd, nrm = self.navigation.obstacles.signed_distance(self.position[idx])
+        if self.navigation is not None and self.navigation.obstacles.count:
+            self._leave(self.navigation.obstacles, idx)
+        if self.movers is not None:
+            self._leave(self.movers.obstacles(self.time), idx)
+
+    def _leave(self, obstacles, idx: np.ndarray) -> None:
+        sd, nrm = obstacles.signed_distance(self.position[idx])
         inside = sd < self.radius[idx]
         if inside.any():
             k = idx[inside]

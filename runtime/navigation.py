@@ -38,11 +38,13 @@ A scene file (:func:`read_scene`) is JSON::
     {"bounds": [xmin, zmin, xmax, zmax],
      "obstacles": [{"circle": [x, z, radius], "height": 2.0},
                    {"box": [x, z, size_x, size_z], "yaw": 30, "height": 3.0}],
-     "waypoints": [[x, z], {"at": [x, z], "dwell": [2, 8]}, ...]}
+     "waypoints": [[x, z], {"at": [x, z], "dwell": [2, 8]}, ...],
+     "movers": [{"box": [size_x, size_z], "path": [[x, z], ...], "speed": 1.5}]}
 
 with metres, degrees and seconds; every key is optional (no waypoints: 16 spread over
 the free area). A waypoint's ``dwell`` (seconds, or [min, max]) is how long an agent
-arriving there stands (in the idle clip) before walking on to the next.
+arriving there stands (in the idle clip) before walking on to the next. Movers are
+carts and vehicles on paths (:mod:`runtime.movers`).
 """
 
 from __future__ import annotations
@@ -578,13 +580,15 @@ def spread_waypoints(obstacles: Obstacles, bounds, count: int = 16, clearance: f
 @dataclass(frozen=True, eq=False)
 class SceneLayout:
     """What a scene file holds: obstacles, waypoints (None: spread automatically), their
-    dwell times ((K, 2) [min, max] seconds, or None) and the walkable bounds (None: sized
-    from the crowd)."""
+    dwell times ((K, 2) [min, max] seconds, or None), the walkable bounds (None: sized
+    from the crowd) and moving obstacles."""
 
     obstacles: Obstacles
     waypoints: np.ndarray | None = None
     bounds: tuple | None = None
     dwell: np.ndarray | None = None
+    #: moving obstacles (:class:`runtime.movers.Movers`) or None
+    movers: object | None = None
 
 
 def _numbers(value, count: int, what: str) -> list[float]:
@@ -600,9 +604,10 @@ def parse_scene(data: dict, source: str = "scene") -> SceneLayout:
     """A :class:`SceneLayout` from a scene file's JSON object (module doc)."""
     if not isinstance(data, dict):
         raise NavigationError(f"{source}: expected a JSON object")
-    unknown = set(data) - {"bounds", "obstacles", "waypoints"}
+    unknown = set(data) - {"bounds", "obstacles", "waypoints", "movers"}
     if unknown:
-        raise NavigationError(f"{source}: unknown key(s) {sorted(unknown)} (bounds, obstacles, waypoints)")
+        raise NavigationError(f"{source}: unknown key(s) {sorted(unknown)} (bounds, obstacles, waypoints, "
+                              f"movers)")
     bounds = None
     if data.get("bounds") is not None:
         bounds = tuple(_numbers(data["bounds"], 4, f"{source}: bounds"))
@@ -659,7 +664,9 @@ def parse_scene(data: dict, source: str = "scene") -> SceneLayout:
         if len(waypoints) < 2:
             raise NavigationError(f"{source}: need at least 2 waypoints, got {len(waypoints)}")
         dwell = np.array(stays) if np.any(np.array(stays) > 0) else None
-    return SceneLayout(obs, waypoints, bounds, dwell)
+    from .movers import parse_movers
+
+    return SceneLayout(obs, waypoints, bounds, dwell, parse_movers(data.get("movers"), source))
 
 
 def read_scene(path) -> SceneLayout:

@@ -240,6 +240,10 @@ def _by_group(group: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return member, np.searchsorted(g, g), np.searchsorted(g, g, side="right")
 
 
+#: sRGB colour of moving obstacles (a service vehicle's yellow)
+MOVER_COLOUR = (222, 170, 40)
+
+
 class CrowdScene:
     """A crowd of a :class:`runtime.population.Population` on a ground (see the module
     doc). ``ground``: a :class:`HeightField` (None: flat y = 0)."""
@@ -283,8 +287,9 @@ class CrowdScene:
         run = np.array([k.clips.speeds[1] for k in kinds])[kind_of]
         self._walk, self._run = walk, run
         self.factor = rng.uniform(0.8, 1.45, n)
+        self.movers = layout.movers if layout is not None else None
         self.crowd = Crowd(pos, settings.radius, self._desired(), settings=steer, seed=seed + 1,
-                           navigation=navigation, group=group)
+                           navigation=navigation, group=group, movers=self.movers)
         self.navigation = navigation
         for _ in range(4):
             self.crowd.resolve_overlaps()
@@ -539,6 +544,10 @@ class CrowdScene:
             for mesh, model in zip((cylinder_mesh(), box_mesh()), self.navigation.obstacles.model_matrices()):
                 if len(model):
                     gpu["obstacles"].append((renderer.add_mesh(mesh), self._on_ground(model)))
+        gpu["movers"] = None
+        if self.movers is not None:
+            gpu["movers"] = (renderer.add_mesh(cylinder_mesh(color=MOVER_COLOUR)),
+                             renderer.add_mesh(box_mesh(color=MOVER_COLOUR)))
         self._gpu = gpu
 
     def _on_ground(self, model: np.ndarray) -> np.ndarray:
@@ -564,7 +573,11 @@ class CrowdScene:
         if gpu["ground"] is not None:
             renderer.draw(gpu["ground"], np.eye(4, dtype=np.float32)[None], bones=eye1,
                           levels=np.zeros(1, np.int64))
-        for mesh, model in gpu["obstacles"]:
+        placed = list(gpu["obstacles"])
+        if gpu["movers"] is not None:
+            models = self.movers.obstacles(self.time).model_matrices()
+            placed += [(mesh, self._on_ground(m)) for mesh, m in zip(gpu["movers"], models) if len(m)]
+        for mesh, model in placed:
             renderer.draw(mesh, model, bones=np.broadcast_to(eye1, (len(model), 1, 4, 4)),
                           levels=np.zeros(len(model), np.int64))
         loco = self.loco
