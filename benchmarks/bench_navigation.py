@@ -1,7 +1,7 @@
 """Crowd navigation timings and outcomes (printed, never asserted).
 
     python benchmarks/bench_navigation.py [--scene examples/plaza.json] [--counts 1000,5000]
-                                          [--seconds 60] [--agents 300]
+                                          [--seconds 60] [--agents 300] [--movers-scene F]
 
 1. Building the flow fields (:class:`runtime.navigation.Navigation`: the grid, its
    16-connected graph, one multi-source Dijkstra, the descent directions) for the
@@ -22,6 +22,8 @@
    ``SteeringSettings.pass_right``) and the shortest ways without passing on the
    right: waypoints reached, agents that reached none, the deepest a body got into an
    obstacle.
+4. Moving obstacles: the crowd scene on ``--movers-scene`` (examples/carts.json) with
+   its movers and without them, taking turns frame by frame.
 """
 
 from __future__ import annotations
@@ -101,6 +103,7 @@ def main(argv=None) -> int:
     ap.add_argument("--counts", default="1000,5000")
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--agents", type=int, default=300)
+    ap.add_argument("--movers-scene", type=Path, default=SCENE.with_name("carts.json"))
     a = ap.parse_args(argv)
     layout = read_scene(a.scene)
     obstacles = layout.obstacles
@@ -168,7 +171,44 @@ def main(argv=None) -> int:
         print(f"  {name:13s}: {int(crowd.goals_reached.sum()):5d} waypoints reached, "
               f"{int((crowd.goals_reached == 0).sum()):4d} agents reached none, deepest in an obstacle "
               f"{1000 * max(deepest, 0.0):.2f} mm")
+    movers_cost(a.movers_scene)
     return 0
+
+
+def movers_cost(path: Path, count: int = 150, frames: int = 300) -> None:
+    """4. What moving obstacles cost a crowd scene: the whole update of ``count``
+    mannequins on ``path`` with its movers and without them (the same file less its
+    "movers"), frame by frame in turn so that load from other processes hits both."""
+    import json
+    import statistics
+
+    from runtime.navigation import parse_scene
+    from runtime.population import Population, mannequin_avatar
+    from runtime.scene import CrowdScene, SceneSettings
+
+    data = json.loads(path.read_text())
+    layouts = {"with movers": parse_scene(data)}
+    data.pop("movers", None)
+    layouts["without"] = parse_scene(data)
+    if layouts["with movers"].movers is None:
+        print(f"\n4. {path.name} has no movers")
+        return
+    pop = Population.from_avatars([mannequin_avatar(h) for h in (1.62, 1.75, 1.86)], count, seed=0,
+                                  names=["a", "b", "c"])
+    scenes = {k: CrowdScene(pop, SceneSettings(layout=v), seed=0) for k, v in layouts.items()}
+    times = {k: {} for k in scenes}
+    for f in range(frames):
+        for k, sc in scenes.items():
+            sc.update(1 / 30)
+            if f >= 30:
+                for stage, ms in sc.timings.items():
+                    times[k].setdefault(stage, []).append(ms)
+    print(f"\n4. {path.name}: {count} characters, {layouts['with movers'].movers.count} movers, "
+          f"the scene update (median ms of {frames - 30} frames, taking turns)")
+    for k, t in times.items():
+        med = {stage: statistics.median(v) for stage, v in t.items()}
+        print(f"  {k:12s}: total {med['total']:5.2f} (steering {med['steer']:.2f}, locomotion and "
+              f"projection {med['locomotion']:.2f})")
 
 
 if __name__ == "__main__":

@@ -471,3 +471,57 @@ def group_slots(idx, g, group_count, px, pz, wx, wz, dwell, desired, spacing, st
             f = min(1.0, top / max(math.hypot(ux, uz), 1e-9))
             out[i, 0] = ux * f
             out[i, 1] = uz * f
+
+
+@njit(**opts)
+def obstacle_distance(px, pz, circles, boxes, out_d, out_n):
+    """Signed distance of ground points (px, pz) to the nearest of the circles (C, 4)
+    and turned boxes (B, 6) of :class:`runtime.navigation.Obstacles` (negative inside),
+    and the unit outward normal there: the compiled twin of ``Obstacles._nearest``
+    (ties go to the first obstacle, circles before boxes)."""
+    for i in range(len(px)):
+        best = np.inf
+        bnx = 1.0
+        bnz = 0.0
+        for c in range(circles.shape[0]):
+            x = px[i] - circles[c, 0]
+            z = pz[i] - circles[c, 1]
+            r = math.hypot(x, z)
+            d = r - circles[c, 2]
+            if d < best:
+                best = d
+                if r > 1e-12:
+                    safe = max(r, 1e-12)
+                    bnx, bnz = x / safe, z / safe
+                else:
+                    bnx, bnz = 1.0, 0.0
+        for b in range(boxes.shape[0]):
+            yaw = boxes[b, 4]
+            cy = math.cos(-yaw)
+            sy = math.sin(-yaw)
+            wx = px[i] - boxes[b, 0]
+            wz = pz[i] - boxes[b, 1]
+            lx = cy * wx + sy * wz
+            lz = -sy * wx + cy * wz
+            qx = abs(lx) - boxes[b, 2]
+            qz = abs(lz) - boxes[b, 3]
+            ox = max(qx, 0.0)
+            oz = max(qz, 0.0)
+            out = math.hypot(ox, oz)
+            d = out + min(max(qx, qz), 0.0)
+            if d < best:
+                best = d
+                safe = max(out, 1e-12)
+                if out > 1e-12:
+                    nx, nz = ox / safe, oz / safe
+                else:
+                    face_x = qx >= qz
+                    nx, nz = (1.0, 0.0) if face_x else (0.0, 1.0)
+                nx *= 1.0 if lx >= 0 else -1.0
+                nz *= 1.0 if lz >= 0 else -1.0
+                c2 = math.cos(yaw)
+                s2 = math.sin(yaw)
+                bnx, bnz = c2 * nx + s2 * nz, -s2 * nx + c2 * nz
+        out_d[i] = best
+        out_n[i, 0] = bnx
+        out_n[i, 1] = bnz

@@ -91,11 +91,21 @@ class Obstacles:
     def count(self) -> int:
         return len(self.circles) + len(self.boxes)
 
-    def signed_distance(self, points, chunk: int = 16384) -> tuple[np.ndarray, np.ndarray]:
+    def signed_distance(self, points, chunk: int = 16384,
+                        backend: str = "numba") -> tuple[np.ndarray, np.ndarray]:
         """Signed distance (N,) metres from ground points (N, 2) x, z to the nearest
         obstacle (negative inside) and the unit outward normal (N, 2) there (+X for a
-        point with no obstacle at all, whose distance is +inf)."""
+        point with no obstacle at all, whose distance is +inf). backend: "numba" (a
+        compiled loop, :func:`runtime._crowd_kernels.obstacle_distance`) or "numpy"
+        (the reference; chunks of ``chunk`` points bound its (N, M) temporaries)."""
         p = np.asarray(points, np.float64).reshape(-1, 2)
+        if backend == "numba":
+            from ._fast import crowd_kernels
+
+            d, n = np.empty(len(p)), np.empty((len(p), 2))
+            crowd_kernels().obstacle_distance(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]),
+                                              self.circles, self.boxes, d, n)
+            return d, n
         d = np.full(len(p), np.inf)
         n = np.zeros((len(p), 2))
         n[:, 0] = 1.0

@@ -18,6 +18,7 @@ from runtime._fast import crowd_kernels
 from runtime.animation import LocomotionClips, far_clip
 from runtime.crowd import Crowd, SteeringSettings
 from runtime.locomotion import Locomotion
+from runtime.navigation import read_scene
 from runtime.skinning import skinning_matrices
 
 
@@ -146,3 +147,17 @@ def test_far_clip_is_the_nearest_band(clips):
     got = far_clip(w, bw)
     fine = w[:, 1] + w[:, 2] >= 0.2
     assert np.array_equal(got[fine], nearest[fine]) and (got[~fine] == 0).all()
+
+
+def test_obstacle_distances_match_the_reference():
+    from pathlib import Path
+
+    ob = read_scene(Path(__file__).resolve().parents[1] / "examples" / "plaza.json").obstacles
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-17, 17, (20000, 2))
+    p[:len(ob.circles)] = ob.circles[:, :2]                 # at the centres: the +X / face fallbacks
+    p[len(ob.circles):len(ob.circles) + len(ob.boxes)] = ob.boxes[:, :2]
+    (da, na), (db, nb) = ob.signed_distance(p), ob.signed_distance(p, backend="numpy")
+    _close(da, db, "signed distance")
+    _close(na, nb, "normals")
+    assert (da < 0).sum() > 100
