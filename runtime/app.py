@@ -387,7 +387,8 @@ def bench_runtime(count: int = 1000, json: bool = False, frames: int = 60, near:
     dt = 1 / 60
     result = {"count": int(count), "near": int(min(near, count)), "ik": ik, "gaze": gaze,
               "character": source, "vertices": int(pop.kinds[0].avatar.mesh.vertex_count),
-              "skinning": skinning, "obstacles": settings.layout.obstacles.count if settings.layout else 0}
+              "skinning": skinning, "obstacles": settings.layout.obstacles.count if settings.layout else 0,
+              "movers": scene.movers.count if scene.movers is not None else 0}
     warm = 10
     stages: dict = {}
     updates, frame_times = [], []
