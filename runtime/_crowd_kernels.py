@@ -9,7 +9,9 @@ characters (or pairs), written by hand because no library does these steps: nump
 spends a few microseconds on each of the ~100 small array operations the references
 make per frame, so 1,000 characters cost milliseconds there and a tenth of one here.
 The loops over characters whose iterations are independent (the locomotion step, the
-neighbour search and terms) run on numba's threads. Tests run both and compare
+neighbour search and terms) run on numba's threads from 2,048 characters
+(``motions.kinematics.PARALLEL_MIN_CHARACTERS``; below, threads cost more than they save,
+and far more on cores that other work holds). Tests run both and compare
 (``tests/test_crowd_kernels.py``). Imported on first use,
 compiled once and cached on disk.
 """

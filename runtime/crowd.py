@@ -323,8 +323,9 @@ class Crowd:
             j = np.empty((n, k), np.int64)
             d2 = np.empty((n, k))
             p = self.position
-            _fast.crowd_kernels().grid_knn(np.ascontiguousarray(p[:, 0]), np.ascontiguousarray(p[:, 1]),
-                                     float(s.sensing_radius), float(s.sensing_radius), j, d2)
+            _fast.run_single_threaded(_fast.crowd_kernels().grid_knn, n, np.ascontiguousarray(p[:, 0]),
+                                      np.ascontiguousarray(p[:, 1]), float(s.sensing_radius),
+                                      float(s.sensing_radius), j, d2)
         else:
             tree = cKDTree(self.position)
             self._tree = tree                  # reused by resolve_overlaps (with a margin)
@@ -484,7 +485,7 @@ class Crowd:
         """(N, 5) the neighbour terms of :meth:`desired_velocity` by the compiled kernel
         (:func:`runtime._crowd_kernels.steer_neighbours`): avoidance and separation
         (x, z), passing on the right (x, z) and the headway room (metres)."""
-        from ._fast import crowd_kernels
+        from ._fast import crowd_kernels, run_single_threaded
 
         s = self.settings
         p, v = self.position, self.velocity
@@ -492,8 +493,8 @@ class Crowd:
                         float(s.pass_right), 1.0 if s.headway_time > 0 else 0.0])
         out = np.empty((self.count, 5))
         c = np.ascontiguousarray
-        crowd_kernels().steer_neighbours(c(p[:, 0]), c(p[:, 1]), c(v[:, 0]), c(v[:, 1]), self.radius,
-                                         c(j), c(valid), c(way[:, 0]), c(way[:, 1]), prm, out)
+        run_single_threaded(crowd_kernels().steer_neighbours, self.count, c(p[:, 0]), c(p[:, 1]), c(v[:, 0]),
+                            c(v[:, 1]), self.radius, c(j), c(valid), c(way[:, 0]), c(way[:, 1]), prm, out)
         return out
 
     def oncoming(self, within: float = 5.0, cone: float = math.radians(40.0), which=None) -> np.ndarray:

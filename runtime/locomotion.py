@@ -221,7 +221,7 @@ class Locomotion:
 
     def _update_numba(self, dt, vd, f):
         """:meth:`update` by the compiled kernel (:func:`runtime._crowd_kernels.locomotion_step`)."""
-        from ._fast import crowd_kernels
+        from ._fast import crowd_kernels, run_single_threaded
 
         s = self.settings
         if not hasattr(self, "_prm"):
@@ -240,8 +240,9 @@ class Locomotion:
         if not (p.flags.c_contiguous and p.flags.writeable and p.dtype == np.float64):
             return self._update_numpy(dt, vd, None if not use else f)
         disp = np.empty((n, 2))
-        crowd_kernels().locomotion_step(
-            dt, vd, f, use, self._prm, self.kind_of, self.walk_speed, self.run_speed, self.stride,
+        run_single_threaded(
+            crowd_kernels().locomotion_step, n, dt, vd, f, use, self._prm, self.kind_of, self.walk_speed,
+            self.run_speed, self.stride,
             self.turn_walk, self.jump_duration, self._disp_flat, self.m, self._stride3, self._jump,
             self._jump_fps, self._jump_len, self.heading, self.yaw_rate, self.speed, self.phase,
             self.idle_time, self.jump_time, self.position, disp)
