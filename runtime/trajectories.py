@@ -11,7 +11,9 @@ writes them as one CSV table, atomically (a temporary file renamed into place):
 
 ``y_m`` is the ground's height under the character; ``heading_deg`` is about +Y from
 +Z (towards +X); ``group`` and ``waypoint`` are -1 where there is none; ``avatar`` is the
-index of the character's avatar in the population (``CrowdScene.kind_of``).
+index of the character's avatar in the population (``CrowdScene.kind_of``). A scene's
+moving obstacles (:mod:`runtime.movers`: carts, vehicles) follow the characters in each
+frame, with ids after theirs (N, N + 1, ...) and ``avatar`` -1.
 """
 
 from __future__ import annotations
@@ -61,6 +63,19 @@ class TrajectoryRecorder:
         rows[:, 9] = waypoint
         rows[:, 10] = world.kind_of
         self._rows.append(rows)
+        movers = getattr(world, "movers", None)
+        if movers is not None:
+            st = movers.at(world.time)
+            m = movers.count
+            rows = np.full((m, len(COLUMNS)), -1.0)
+            rows[:, 0] = self.frames
+            rows[:, 1] = time_s
+            rows[:, 2] = n + np.arange(m)
+            rows[:, 3], rows[:, 5] = st.position[:, 0], st.position[:, 1]
+            rows[:, 4] = world.ground_height(st.position[:, 0], st.position[:, 1])
+            rows[:, 6] = np.degrees(st.heading)
+            rows[:, 7] = np.hypot(st.velocity[:, 0], st.velocity[:, 1])
+            self._rows.append(rows)
         self.frames += 1
 
     def write(self) -> Path:

@@ -143,9 +143,16 @@ def test_a_recorded_crowd_shows_its_carts_where_they_are(tmp_path, monkeypatch):
                          "height": 1.8}]}
     path = tmp_path / "carts.json"
     path.write_text(json.dumps(scene))
-    out = crowd(count=12, seed=1, record=tmp_path / "frames", frames=30, size=(320, 240), scene=path)
+    out = crowd(count=12, seed=1, record=tmp_path / "frames", frames=30, size=(320, 240), scene=path,
+                trajectories=tmp_path / "tracks.csv")
     st = out["movers"]
     assert st.position[0, 0] > -5 + 3.0                   # it has moved on along its path
+    # the trajectories hold the cart too: id 12 (after the characters), avatar -1, at 4 m/s
+    table = np.loadtxt(tmp_path / "tracks.csv", delimiter=",", skiprows=1)
+    cart = table[table[:, 2] == 12]
+    assert len(cart) == 30 and (cart[:, 10] == -1).all() and (table[table[:, 2] < 12][:, 10] >= 0).all()
+    assert np.allclose(cart[-1, [3, 5]], st.position[0], atol=1e-3) and np.allclose(cart[:, 7], 4.0)
+    assert np.allclose(np.diff(cart[:, 3]), 4.0 * np.diff(cart[:, 1]), atol=2e-3)
     frame = frames_of(tmp_path / "frames")[-1]
     cam = out["camera"]
     empty = empty_frame(cam)
