@@ -451,22 +451,9 @@ class Crowd:
             return
         p, v, r = self.position[close], self.velocity[close], self.radius[close]
         if s.mover_strength > 0:
-            tau, sep = self.movers.time_to_collision(t, p, v, r, s.time_horizon)
+            tau, side = self.movers.aside(t, p, v, r, s.time_horizon)
             hit = np.isfinite(tau)
             if hit.any():
-                # aside: the separation at impact across the relative velocity; head on,
-                # the agent's offset now across it, and failing that its right
-                st = self.movers.at(t)
-                w = v[:, None, :] - st.velocity[None]
-                u = w / np.maximum(np.hypot(w[..., 0], w[..., 1]), 1e-9)[..., None]
-                x = p[:, None, :] - st.position[None]
-                side = sep - (sep * u).sum(-1, keepdims=True) * u
-                now = x - (x * u).sum(-1, keepdims=True) * u
-                right = np.stack([-u[..., 1], u[..., 0]], -1)
-                length = np.hypot(side[..., 0], side[..., 1])[..., None]
-                side = np.where(length > 0.05, side, np.where(
-                    np.hypot(now[..., 0], now[..., 1])[..., None] > 0.05, now, right))
-                side /= np.maximum(np.hypot(side[..., 0], side[..., 1]), 1e-9)[..., None]
                 th = np.where(hit, tau, s.time_horizon)
                 mag = np.where(hit, (s.time_horizon - th) / (s.time_horizon * np.maximum(th, 0.2)), 0.0)
                 want[close] += s.avoid_strength * s.mover_strength * (mag[..., None] * side).sum(axis=1)

@@ -223,29 +223,24 @@ class Locomotion:
         """:meth:`update` by the compiled kernel (:func:`runtime._crowd_kernels.locomotion_step`)."""
         from ._fast import crowd_kernels, run_single_threaded
 
+        p = self.position                 # may be shared (CrowdScene's crowd moves with it)
+        if not (p.flags.c_contiguous and p.flags.writeable and p.dtype == np.float64):
+            return self._update_numpy(dt, vd, f)
         s = self.settings
-        if not hasattr(self, "_prm"):
-            self._prm = np.array([s.acceleration, s.deceleration, s.max_speed, s.turn_rate_idle,
-                                  s.turn_rate_run, s.turn_gain, s.yaw_acceleration, s.jump_fade_in,
-                                  s.jump_fade_out], np.float64)
+        prm = np.array([s.acceleration, s.deceleration, s.max_speed, s.turn_rate_idle, s.turn_rate_run,
+                        s.turn_gain, s.yaw_acceleration, s.jump_fade_in, s.jump_fade_out], np.float64)
         n = self.count
-        vd = np.ascontiguousarray(vd)
-        use = f is not None
-        f = np.ascontiguousarray(f) if use else np.empty(0)
         for k in ("heading", "yaw_rate", "speed", "phase", "idle_time", "jump_time"):
             a = getattr(self, k)
             if not (a.flags.c_contiguous and a.flags.writeable and a.dtype == np.float64):
                 setattr(self, k, np.array(a, np.float64))        # the kernel writes in place
-        p = self.position                 # may be shared (CrowdScene's crowd moves with it)
-        if not (p.flags.c_contiguous and p.flags.writeable and p.dtype == np.float64):
-            return self._update_numpy(dt, vd, None if not use else f)
         disp = np.empty((n, 2))
         run_single_threaded(
-            crowd_kernels().locomotion_step, n, dt, vd, f, use, self._prm, self.kind_of, self.walk_speed,
-            self.run_speed, self.stride,
-            self.turn_walk, self.jump_duration, self._disp_flat, self.m, self._stride3, self._jump,
-            self._jump_fps, self._jump_len, self.heading, self.yaw_rate, self.speed, self.phase,
-            self.idle_time, self.jump_time, self.position, disp)
+            crowd_kernels().locomotion_step, n, dt, np.ascontiguousarray(vd),
+            np.empty(0) if f is None else np.ascontiguousarray(f), f is not None, prm, self.kind_of,
+            self.walk_speed, self.run_speed, self.stride, self.turn_walk, self.jump_duration, self._disp_flat,
+            self.m, self._stride3, self._jump, self._jump_fps, self._jump_len, self.heading, self.yaw_rate,
+            self.speed, self.phase, self.idle_time, self.jump_time, self.position, disp)
         self.last_displacement = disp
         self.time += dt
         return disp

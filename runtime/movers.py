@@ -170,6 +170,25 @@ class Movers:
         the separation (N, M, 2) from the mover to the agent at that moment, in the
         world. A circle: the agents' own quadratic; a box: a ray against the box grown
         by the radius (its corners square, so a touch at a corner is seen a little early)."""
+        return self._collisions(t, points, velocity, radius, horizon)[:2]
+
+    def aside(self, t: float, points, velocity, radius, horizon: float):
+        """The time to collision (N, M) of :meth:`time_to_collision` and the direction
+        (N, M, 2 unit vectors) for each agent to step out of each mover's path: the separation
+        at impact across the relative velocity; head on, the agent's offset now across
+        it; failing that, the agent's right of it."""
+        tau, sep, x, w = self._collisions(t, points, velocity, radius, horizon)
+        u = w / np.maximum(np.hypot(w[..., 0], w[..., 1]), 1e-9)[..., None]
+        side = sep - (sep * u).sum(-1, keepdims=True) * u
+        now = x - (x * u).sum(-1, keepdims=True) * u
+        right = np.stack([-u[..., 1], u[..., 0]], -1)
+        side = np.where(np.hypot(side[..., 0], side[..., 1])[..., None] > 0.05, side,
+                        np.where(np.hypot(now[..., 0], now[..., 1])[..., None] > 0.05, now, right))
+        return tau, side / np.maximum(np.hypot(side[..., 0], side[..., 1]), 1e-9)[..., None]
+
+    def _collisions(self, t, points, velocity, radius, horizon):
+        """:meth:`time_to_collision`'s (tau, separation at impact), with the offsets
+        (N, M, 2) mover -> agent now and the relative velocities."""
         st = self.at(t)
         p = np.asarray(points, np.float64)
         v = np.asarray(velocity, np.float64)
@@ -212,7 +231,7 @@ class Movers:
             tau[:, b] = np.where(hit, t_near, np.where(inside & closing, 0.0, np.inf))
         tau = np.where(tau < horizon, tau, np.inf)
         sep = x + w * np.where(np.isfinite(tau), tau, 0.0)[..., None]
-        return tau, sep
+        return tau, sep, x, w
 
 
 def parse_movers(items, source: str) -> Movers | None:

@@ -99,6 +99,8 @@ class Obstacles:
         compiled loop, :func:`runtime._crowd_kernels.obstacle_distance`) or "numpy"
         (the reference; chunks of ``chunk`` points bound its (N, M) temporaries)."""
         p = np.asarray(points, np.float64).reshape(-1, 2)
+        if backend not in ("numba", "numpy"):
+            raise NavigationError(f"backend {backend!r}: expected 'numba' or 'numpy'")
         if backend == "numba":
             from ._fast import crowd_kernels
 
