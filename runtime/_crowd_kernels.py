@@ -25,6 +25,8 @@ from numba import njit, prange
 
 from motions.kinematics import quiet_numba_tbb
 
+from ._kernels import clip, smoothstep
+
 quiet_numba_tbb()
 
 opts = dict(cache=True, nogil=True, fastmath=False, error_model="numpy")
@@ -39,17 +41,6 @@ def _wrap(a):
 
 
 @njit(**opts)
-def _clip(x, lo, hi):
-    return min(max(x, lo), hi)
-
-
-@njit(**opts)
-def _smoothstep(x):
-    x = _clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-@njit(**opts)
 def _table(disp, m, kind, layer, phase, c):
     f = (phase % 1.0) * m
     i = min(int(f), m - 1)
@@ -60,9 +51,9 @@ def _table(disp, m, kind, layer, phase, c):
 
 @njit(**opts)
 def _jump_table(jump, fps, length, kind, t, c):
-    f = _clip(t * fps[kind], 0.0, length[kind] - 1.0)
+    f = clip(t * fps[kind], 0.0, length[kind] - 1.0)
     i = min(int(f), max(length[kind] - 2, 0))
-    a = _clip(f - i, 0.0, 1.0)
+    a = clip(f - i, 0.0, 1.0)
     i1 = min(i + 1, jump.shape[1] - 1)
     return jump[kind, i, c] * (1.0 - a) + jump[kind, i1, c] * a
 
@@ -98,32 +89,32 @@ def locomotion_step(dt, vd, facing, use_facing, prm, kind_of, walk_speed, run_sp
         tw = turn_walk[i]
         # 1. heading (the turn limit at the current speed)
         v = speed[i]
-        a = _clip(v / ws, 0.0, 1.0)
-        b = _clip((v - ws) / (rs - ws), 0.0, 1.0)
+        a = clip(v / ws, 0.0, 1.0)
+        b = clip((v - ws) / (rs - ws), 0.0, 1.0)
         if v <= ws:
             limit = rate_idle + (tw - rate_idle) * a
         else:
             limit = tw + (rate_run - tw) * b
-        rate = 0.0 if jumping else _clip(err * gain, -limit, limit)
-        yaw_rate[i] += _clip(rate - yaw_rate[i], -yaw_acc * dt, yaw_acc * dt)
+        rate = 0.0 if jumping else clip(err * gain, -limit, limit)
+        yaw_rate[i] += clip(rate - yaw_rate[i], -yaw_acc * dt, yaw_acc * dt)
         h_old = heading[i]
         h_new = _wrap(h_old + yaw_rate[i] * dt)
         heading[i] = h_new
         # 2. speed (slow down to turn sharply)
         target = min(want, max_speed * rs) * max(0.1, 0.5 + 0.5 * math.cos(err)) if moving else 0.0
-        v = max(0.0, v + _clip(target - v, -dec * dt, acc * dt))
+        v = max(0.0, v + clip(target - v, -dec * dt, acc * dt))
         speed[i] = v
         # layer weights at the new speed (runtime.animation.locomotion_weights)
         vv = max(v, 0.0)
         if vv < ws:
-            w_walk = math.sqrt(_clip(vv / ws, 0.0, 1.0))
+            w_walk = math.sqrt(clip(vv / ws, 0.0, 1.0))
             w_run = 0.0
         else:
-            a = _clip((vv - ws) / (rs - ws), 0.0, 1.0)
+            a = clip((vv - ws) / (rs - ws), 0.0, 1.0)
             w_walk = 1.0 - a
             w_run = a
         if jumping:
-            wj = min(_smoothstep(jt / fade_in), _smoothstep((jump_duration[i] - jt) / fade_out))
+            wj = min(smoothstep(jt / fade_in), smoothstep((jump_duration[i] - jt) / fade_out))
         else:
             wj = 0.0
         # 3. phase at the cadence of the blended stride, 4. root motion

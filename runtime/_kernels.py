@@ -256,6 +256,11 @@ def clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 @njit(**opts)
+def smoothstep(x):
+    x = clip(x, 0.0, 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+@njit(**opts)
 def sign(x):
     return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
 
@@ -465,12 +470,6 @@ def bind_multiply(g, inverse_bind, out):
 
 
 @njit(**opts)
-def _smooth(x):
-    x = clip(x, 0.0, 1.0)
-    return x * x * (3.0 - 2.0 * x)
-
-
-@njit(**opts)
 def plant_feet(idx, frame, dt, prm, hip, knee, ank_m, ank_w, h_foot, origin, heading, contact,
                locked, lock, offset, release, pelvis, weight, last_frame, out_target, out_tm, out_pelvis,
                out_w):
@@ -502,7 +501,7 @@ def plant_feet(idx, frame, dt, prm, hip, knee, ank_m, ank_w, h_foot, origin, hea
             anim0 = ank_w[a, f, 0]
             anim1 = ank_w[a, f, 1] + (h_foot[a, f] - origin[a, 1])
             anim2 = ank_w[a, f, 2]
-            sm = _smooth(release[i, f])
+            sm = smoothstep(release[i, f])
             shown0 = anim0 + offset[i, f, 0] * sm
             shown1 = anim1 + offset[i, f, 1] * sm
             shown2 = anim2 + offset[i, f, 2] * sm
@@ -529,7 +528,7 @@ def plant_feet(idx, frame, dt, prm, hip, knee, ank_m, ank_w, h_foot, origin, hea
             if locked[i, f]:
                 t0, t1, t2 = lock[i, f, 0], lock[i, f, 1], lock[i, f, 2]
             else:
-                sm = _smooth(release[i, f])
+                sm = smoothstep(release[i, f])
                 t0 = anim0 + offset[i, f, 0] * sm
                 t1 = anim1 + offset[i, f, 1] * sm
                 t2 = anim2 + offset[i, f, 2] * sm

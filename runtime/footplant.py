@@ -89,6 +89,8 @@ def yaw_rotate(heading, v):
 
 
 _FORWARD = np.array([0.0, 0.0, 1.0])
+#: the knee's bend limits (radians) of the leg IK, and the reach they leave a leg
+_KNEE_MIN, _KNEE_MAX = np.radians(10.0), np.radians(175.0)
 
 
 def _leg_rig(clips: LocomotionClips) -> dict:
@@ -132,7 +134,7 @@ class FootPlanter:
     def _prm(self) -> np.ndarray:
         s = self.settings
         return np.array([s.lock_threshold, s.max_lock_distance, s.release_time, s.reach, s.pelvis_rise,
-                         s.blend_in, np.cos(np.radians(175.0))])
+                         s.blend_in, np.cos(_KNEE_MAX)])
 
     def step(self) -> None:
         """Mark a new frame (characters not solved in the previous frame restart)."""
@@ -197,7 +199,7 @@ class FootPlanter:
             out = rot.copy()
             k.leg_ik(rig["parents"], rig["offsets"], rig["path"], legs, rig["rest_hip"], _FORWARD, out,
                      np.ascontiguousarray(root), t_m, pelvis, w,
-                     float(np.radians(10.0)), float(np.radians(175.0)))
+                     float(_KNEE_MIN), float(_KNEE_MAX))
             root[:, 1] -= pelvis * w
             return out, root
         anim = ank_w.copy()
@@ -236,7 +238,7 @@ class FootPlanter:
         # pelvis drop so both legs reach
         l1 = np.linalg.norm(knee - hip, axis=-1)
         l2 = np.linalg.norm(ank_m - knee, axis=-1)
-        reach = s.reach * np.sqrt(np.maximum(l1 ** 2 + l2 ** 2 - 2 * l1 * l2 * np.cos(np.radians(175.0)), 0))
+        reach = s.reach * np.sqrt(np.maximum(l1 ** 2 + l2 ** 2 - 2 * l1 * l2 * np.cos(_KNEE_MAX), 0))
         v = hip[..., 1] - t_m[..., 1]
         r = np.hypot(hip[..., 0] - t_m[..., 0], hip[..., 2] - t_m[..., 2])
         need = np.where(r < reach, v - np.sqrt(np.maximum(reach ** 2 - r ** 2, 0.0)), v)

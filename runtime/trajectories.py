@@ -65,7 +65,7 @@ class TrajectoryRecorder:
         self._rows.append(rows)
         movers = getattr(world, "movers", None)
         if movers is not None:
-            st = movers.at(world.time)
+            st = movers.at(time_s)
             m = movers.count
             rows = np.full((m, len(COLUMNS)), -1.0)
             rows[:, 0] = self.frames
