@@ -23,7 +23,13 @@
    right: waypoints reached, agents that reached none, the deepest a body got into an
    obstacle.
 4. Moving obstacles: the crowd scene on ``--movers-scene`` (examples/carts.json) with
-   its movers and without them, taking turns frame by frame.
+   its movers and without them, taking turns frame by frame, and with its movers
+   foreseen straight on from now (``SteeringSettings.mover_step=0``).
+5. Foreseeing the movers' ways: ~216 agents among two carts and a robot for 30 s
+   (tests/mover_crowd.py), over ``--seeds`` seeds, stepping aside from where each
+   mover will be as it turns and ramps (``SteeringSettings.mover_step``, the default
+   0.25 s, and 0.1 s) against straight on from now (0), and only pushed out of them
+   by the overlap projection: metres of push and agents pushed more than 5 cm.
 """
 
 from __future__ import annotations
@@ -104,6 +110,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--agents", type=int, default=300)
     ap.add_argument("--movers-scene", type=Path, default=SCENE.with_name("carts.json"))
+    ap.add_argument("--seeds", type=int, default=8)
     a = ap.parse_args(argv)
     layout = read_scene(a.scene)
     obstacles = layout.obstacles
@@ -172,6 +179,7 @@ def main(argv=None) -> int:
               f"{int((crowd.goals_reached == 0).sum()):4d} agents reached none, deepest in an obstacle "
               f"{1000 * max(deepest, 0.0):.2f} mm")
     movers_cost(a.movers_scene)
+    foresight(clips, a.seeds)
     return 0
 
 
@@ -179,6 +187,7 @@ def movers_cost(path: Path, count: int = 150, frames: int = 300) -> None:
     """4. What moving obstacles cost a crowd scene: the whole update of ``count``
     mannequins on ``path`` with its movers and without them (the same file less its
     "movers"), frame by frame in turn so that load from other processes hits both."""
+    import dataclasses
     import json
     import statistics
 
@@ -196,6 +205,9 @@ def movers_cost(path: Path, count: int = 150, frames: int = 300) -> None:
     pop = Population.from_avatars([mannequin_avatar(h) for h in (1.62, 1.75, 1.86)], count, seed=0,
                                   names=["a", "b", "c"])
     scenes = {k: CrowdScene(pop, SceneSettings(layout=v), seed=0) for k, v in layouts.items()}
+    straight = dataclasses.replace(scenes["with movers"].crowd.settings, mover_step=0.0)
+    scenes["straight on"] = CrowdScene(pop, SceneSettings(layout=layouts["with movers"], steering=straight),
+                                       seed=0)
     times = {k: {} for k in scenes}
     for f in range(frames):
         for k, sc in scenes.items():
@@ -209,6 +221,22 @@ def movers_cost(path: Path, count: int = 150, frames: int = 300) -> None:
         med = {stage: statistics.median(v) for stage, v in t.items()}
         print(f"  {k:12s}: total {med['total']:5.2f} (steering {med['steer']:.2f}, locomotion and "
               f"projection {med['locomotion']:.2f})")
+
+
+
+def foresight(clips, seeds: int) -> None:
+    """Section 5 (module doc)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+    from mover_crowd import simulate_among_movers
+
+    runs = {"projection only": {"mover_strength": 0.0}, "straight on (0 s)": {"mover_step": 0.0},
+            "foreseen, 0.1 s": {"mover_step": 0.1}, "foreseen, 0.25 s": {}}
+    print(f"\n5. ~216 agents among two carts and a robot, 30 s, seeds 1-{seeds}: push the movers made")
+    for name, steering in runs.items():
+        r = np.array([simulate_among_movers(clips, seed=s, **steering)[:2] for s in range(1, seeds + 1)])
+        each = " ".join(f"{x:.1f}" for x in r[:, 0])
+        print(f"  {name:18s}: {r[:, 0].sum():7.1f} m in all (per seed {each}), "
+              f"{int(r[:, 1].sum())} agents more than 5 cm in a step")
 
 
 if __name__ == "__main__":

@@ -86,6 +86,9 @@ class SteeringSettings:
         multiple of ``avoid_strength``: an agent that would touch one within
         ``time_horizon`` steps aside from its path, the whole way (a mover does not
         yield); 0: bodies are only pushed out of movers by the overlap projection.
+    mover_step: seconds: agents foresee a mover's way as it is (it turns, slows,
+        stops: :meth:`runtime.movers.Movers.time_to_collision`), piece by piece of this
+        length over ``time_horizon``; 0: straight on at its velocity now.
     """
 
     bounds: tuple | None = (-20.0, -20.0, 20.0, 20.0)
@@ -108,6 +111,7 @@ class SteeringSettings:
     group_strength: float = 1.0
     headway_time: float = 0.4
     mover_strength: float = 2.0
+    mover_step: float = 0.25
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -124,6 +128,8 @@ class SteeringSettings:
             raise CrowdError(f"headway_time {self.headway_time}: expected seconds >= 0")
         if not self.mover_strength >= 0:
             raise CrowdError(f"mover_strength {self.mover_strength}: expected >= 0")
+        if not self.mover_step >= 0:
+            raise CrowdError(f"mover_step {self.mover_step}: expected seconds >= 0")
 
 
 class Crowd:
@@ -451,7 +457,7 @@ class Crowd:
             return
         p, v, r = self.position[close], self.velocity[close], self.radius[close]
         if s.mover_strength > 0:
-            tau, side = self.movers.aside(t, p, v, r, s.time_horizon)
+            tau, side = self.movers.aside(t, p, v, r, s.time_horizon, s.mover_step)
             hit = np.isfinite(tau)
             if hit.any():
                 th = np.where(hit, tau, s.time_horizon)

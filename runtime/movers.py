@@ -5,9 +5,19 @@ a box that follows a path at its own speed and yields to nobody.
 ground positions, headings and velocities (a pure function of time, so a recorded or
 replayed scene places them the same way), and :meth:`Movers.obstacles` the same as
 :class:`runtime.navigation.Obstacles`, whose signed distance the crowd uses. A mover
-travels its path (a polyline of two or more points) at a constant speed, facing the
-way it goes: round and round (``loop``: the last point joins the first) or there and
-back. ``start`` is how far along the path (metres) it is at time 0.
+travels its path (a polyline of two or more points) facing the way it goes: round and
+round (``loop``: the last point joins the first) or there and back. It drives as a
+vehicle does:
+
+- it rounds each corner on an arc of ``turn_radius`` metres (by default a box's length,
+  so a cart swings round and the bodies beside it see it turn; a circle's 0), made
+  smaller where the sides are too short for it;
+- it stops at its ``stops`` (path points, each with a wait in seconds: a tram at its
+  platforms) and, there and back, at both ends;
+- it speeds up to and slows down from ``speed`` at ``accel`` m/s^2 at every stop
+  (``inf``: at once); a loop with no stops drives at ``speed`` all the way.
+
+``start`` is how far along the path (metres from its first point) it is at time 0.
 
 The crowd (:class:`runtime.crowd.Crowd`, ``movers=``) treats them as Unity's
 NavMeshObstacle without carving or a Recast agent of infinite weight: agents predict
@@ -19,17 +29,22 @@ them: a mover crosses the ways, it does not block them.
 In a scene file (:func:`runtime.navigation.read_scene`)::
 
     "movers": [{"box": [size_x, size_z], "path": [[x, z], ...], "speed": 1.5,
-                "loop": true, "start": 0.0, "height": 1.6},
+                "loop": true, "start": 0.0, "height": 1.6, "accel": 1.0,
+                "turn_radius": 2.6, "stops": [{"point": 2, "wait": 20}]},
                {"circle": radius, "path": [[x, z], [x, z]], "speed": 0.8}]
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from .navigation import NavigationError, Obstacles, _numbers, _yaw_rotate
+
+#: the most a rounded corner's polyline turns between two of its points (radians)
+ARC_STEP = math.radians(10.0)
 
 
 @dataclass(frozen=True)
@@ -42,16 +57,107 @@ class MoverState:
     velocity: np.ndarray
 
 
+def rounded_path(points: np.ndarray, loop: bool, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The polyline ``points`` (P, 2) with each corner replaced by a circular arc of
+    ``radius`` metres (smaller where a side is too short to hold the arcs at both its
+    ends: each takes at most half of it), sampled every :data:`ARC_STEP` at most.
+
+    Returns the new polyline (Q, 2), which starts at point 0 (on a loop: at the middle
+    of corner 0's arc; the closing point is not repeated), the arc length (P,) metres
+    along it where each given point is passed (a corner: its arc's middle), and the
+    circle's unit tangent (Q, 2) at each arc point (NaN elsewhere), so that a heading
+    can turn smoothly along the chords.
+    """
+    p = np.asarray(points, np.float64)
+    n = len(p)
+    corners = range(n) if loop else range(1, n - 1)
+    pieces = {}                                # corner -> (arc before its middle, middle, after)
+    for k in corners:
+        a, b, c = p[k - 1], p[k], p[(k + 1) % n]
+        u, w = b - a, c - b
+        lu, lw = math.hypot(*u), math.hypot(*w)
+        if radius <= 0 or lu < 1e-9 or lw < 1e-9:
+            continue
+        u, w = u / lu, w / lw
+        turn = math.atan2(u[0] * w[1] - u[1] * w[0], float(u @ w))        # signed, (-pi, pi]
+        if abs(turn) < 1e-6 or abs(turn) > math.pi - 1e-6:
+            continue
+        r = min(radius, 0.5 * min(lu, lw) / math.tan(0.5 * abs(turn)))
+        tangent = r * math.tan(0.5 * abs(turn))
+        left = np.array([-u[1], u[0]]) * math.copysign(1.0, turn)         # towards the centre
+        centre = b - u * tangent + left * r
+        steps = 2 * max(1, math.ceil(0.5 * abs(turn) / ARC_STEP))
+        # the arc from the tangent point on the way in to the one on the way out
+        start = -left * r
+        ang = np.linspace(0.0, turn, steps + 1)
+        cs, sn = np.cos(ang), np.sin(ang)
+        arc = centre + np.column_stack([cs * start[0] - sn * start[1], sn * start[0] + cs * start[1]])
+        tan = np.column_stack([cs * u[0] - sn * u[1], sn * u[0] + cs * u[1]])
+        arc = np.hstack([arc, tan])
+        pieces[k] = (arc[:steps // 2], arc[steps // 2], arc[steps // 2 + 1:])
+    out, mark = [], []
+    order = list(range(n))
+    for k in order:
+        if k in pieces:
+            before, middle, after = pieces[k]
+            if not (loop and k == 0):
+                out.extend(before)
+            mark.append(len(out))
+            out.append(middle)
+            out.extend(after)
+        else:
+            mark.append(len(out))
+            out.append(np.array([*p[k], np.nan, np.nan]))
+    if loop and 0 in pieces:
+        out.extend(pieces[0][0])
+    q = np.array(out)
+    closed = np.vstack([q, q[:1]]) if loop else q
+    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(closed[:, :2], axis=0).T))])
+    return q[:, :2], cum[mark], q[:, 2:]
+
+
+def _leg(distance: float, speed: float, accel: float) -> tuple[float, float, float]:
+    """A stop-to-stop leg of ``distance`` metres: (seconds moving, seconds of each
+    ramp, peak speed), up to ``speed`` and down again at ``accel`` (a triangle where
+    the leg is too short to reach the speed)."""
+    if not math.isfinite(accel):
+        return distance / speed, 0.0, speed
+    ramp = speed / accel
+    if accel * ramp * ramp >= distance:               # two ramps would cover more than the leg
+        peak = math.sqrt(accel * distance)
+        return 2.0 * peak / accel, peak / accel, peak
+    return 2.0 * ramp + (distance - accel * ramp * ramp) / speed, ramp, speed
+
+
+def _along(tau, tm, ramp, peak, accel, distance):
+    """Metres driven and the speed ``tau`` seconds into legs (any shape, numpy) that
+    take ``tm`` seconds moving (after which they stand), ramping for ``ramp`` s."""
+    standing = tau >= tm
+    tau = np.minimum(tau, tm)
+    a = np.where(ramp > 0, accel, 0.0)
+    up = tau < ramp
+    down = tau > tm - ramp
+    rest = tm - tau
+    cruise = 0.5 * a * ramp * ramp + peak * (tau - ramp)
+    d = np.where(up, 0.5 * a * tau * tau, np.where(down, distance - 0.5 * a * rest * rest, cruise))
+    v = np.where(up, a * tau, np.where(down, a * rest, peak))
+    return np.clip(d, 0.0, distance), np.where(standing, 0.0, np.maximum(v, 0.0))
+
+
 class Movers:
     """M moving obstacles (see the module doc).
 
     shapes: (M,) "circle" or "box"; sizes: (M, 2) the radius and 0, or the box's full
     size along its own x (across its way) and z (along its way), metres; paths: M
     arrays (P_i, 2) of ground points; speed: (M,) m/s > 0; loop: (M,) bool; start:
-    (M,) metres along the path at time 0; height: (M,) metres (drawing only).
+    (M,) metres along the path at time 0; height: (M,) metres (drawing only); accel:
+    (M,) m/s^2 > 0 (``inf``: no ramps); turn_radius: (M,) metres >= 0 or None (a
+    box's length, a circle's 0); stops: None or M lists of (path point index, wait
+    seconds).
     """
 
-    def __init__(self, shapes, sizes, paths, speed, loop=True, start=0.0, height=1.6):
+    def __init__(self, shapes, sizes, paths, speed, loop=True, start=0.0, height=1.6,
+                 accel=1.0, turn_radius=None, stops=None):
         m = len(shapes)
         self.shapes = [str(s) for s in shapes]
         if any(s not in ("circle", "box") for s in self.shapes):
@@ -61,6 +167,14 @@ class Movers:
         self.loop = np.broadcast_to(np.asarray(loop, bool), (m,)).copy()
         self.start = np.broadcast_to(np.asarray(start, np.float64), (m,)).copy()
         self.height = np.broadcast_to(np.asarray(height, np.float64), (m,)).copy()
+        self.accel = np.broadcast_to(np.asarray(accel, np.float64), (m,)).copy()
+        circle = np.array([s == "circle" for s in self.shapes], bool)
+        default_turn = np.where(circle, 0.0, self.sizes[:, 1])
+        if turn_radius is None:
+            turn_radius = math.nan
+        given = np.broadcast_to(np.array(turn_radius, object), (m,))
+        given = np.array([math.nan if x is None else float(x) for x in given])
+        self.turn_radius = np.where(np.isnan(given), default_turn, given)         # None / nan: the default
         if len(paths) != m:
             raise NavigationError(f"movers: {m} shapes but {len(paths)} paths")
         self.paths = []
@@ -69,24 +183,59 @@ class Movers:
             if p.ndim != 2 or p.shape[1] != 2 or len(p) < 2 or not np.all(np.isfinite(p)):
                 raise NavigationError(f"mover {i}: path must be two or more finite [x, z] points")
             self.paths.append(p)
-        for k, a in (("speed", self.speed), ("start", self.start), ("height", self.height)):
+        for k, a in (("speed", self.speed), ("start", self.start), ("height", self.height),
+                     ("turn_radius", self.turn_radius)):
             if not np.all(np.isfinite(a)):
                 raise NavigationError(f"movers: every {k} must be finite")
         if np.any(self.speed <= 0) or np.any(self.height <= 0):
             raise NavigationError("movers: speeds and heights must be > 0")
-        circle = np.array([s == "circle" for s in self.shapes], bool)
+        if not np.all(self.accel > 0):
+            raise NavigationError("movers: accel must be > 0 m/s^2 (inf: no ramps)")
+        if np.any(self.turn_radius < 0):
+            raise NavigationError("movers: turn_radius must be metres >= 0")
         if np.any(self.sizes[circle, 0] <= 0) or np.any(self.sizes[~circle] <= 0):
             raise NavigationError("movers: radii and sizes must be > 0")
+        stops = [[] for _ in range(m)] if stops is None else [list(s or []) for s in stops]
+        if len(stops) != m:
+            raise NavigationError(f"movers: {m} shapes but {len(stops)} lists of stops")
+        self.stops = []
+        for i, (st, p) in enumerate(zip(stops, self.paths)):
+            clean = {}
+            for k, w in st:
+                if not (float(k).is_integer() and 0 <= int(k) < len(p)):
+                    raise NavigationError(f"mover {i}: stop at point {float(k):g}: "
+                                          f"its path has points 0 to {len(p) - 1}")
+                if not (math.isfinite(float(w)) and float(w) >= 0):
+                    raise NavigationError(f"mover {i}: stop at point {int(k)}: wait must be seconds >= 0")
+                if int(k) in clean:
+                    raise NavigationError(f"mover {i}: two stops at point {int(k)}")
+                clean[int(k)] = float(w)
+            self.stops.append(sorted(clean.items()))
         self._circle = circle
         self._last = None
         self._last_obstacles = None
-        # Each path as segments (closing the loop where it loops), with their lengths and
-        # the arc length at each segment's start, padded to one (M, S) table.
+        # Each route: the path with its corners rounded, as segments (closing the loop
+        # where it loops), their lengths and the arc length at each segment's start,
+        # padded to one (M, S) table; and its legs from stop to stop, padded to (M, K).
+        routes, marks, tangents = [], [], []
+        for i, p in enumerate(self.paths):
+            q, mark, tangent = rounded_path(p, bool(self.loop[i]), float(self.turn_radius[i]))
+            routes.append(q)
+            marks.append(mark)
+            tangents.append(tangent)
+        #: (Q_i, 2) the paths as driven, corners rounded
+        self.routes = routes
         segs = []
-        for p, lp in zip(self.paths, self.loop):
-            pts = np.vstack([p, p[:1]]) if lp else p
+        for q, tg, lp in zip(routes, tangents, self.loop):
+            pts = np.vstack([q, q[:1]]) if lp else q
+            tg = np.vstack([tg, tg[:1]]) if lp else tg
             d = np.diff(pts, axis=0)
-            segs.append((pts[:-1], d, np.hypot(d[:, 0], d[:, 1])))
+            # the heading at each end of each segment: the arc's tangent there, or the
+            # segment's own way off the arcs
+            h = np.arctan2(d[:, 0], d[:, 1])
+            h0 = np.where(np.isnan(tg[:-1, 0]), h, np.arctan2(tg[:-1, 0], tg[:-1, 1]))
+            h1 = np.where(np.isnan(tg[1:, 0]), h, np.arctan2(tg[1:, 0], tg[1:, 1]))
+            segs.append((pts[:-1], d, np.hypot(d[:, 0], d[:, 1]), h0, h0 + np.angle(np.exp(1j * (h1 - h0)))))
         self.length = np.array([s[2].sum() for s in segs])
         bad = np.flatnonzero(self.length <= 1e-9)
         if len(bad):
@@ -96,10 +245,71 @@ class Movers:
         self._d = np.zeros((m, s_max, 2))
         self._len = np.zeros((m, s_max))
         self._cum = np.full((m, s_max), np.inf)
-        for i, (a, d, ln) in enumerate(segs):
+        self._h0 = np.zeros((m, s_max))
+        self._h1 = np.zeros((m, s_max))
+        for i, (a, d, ln, h0, h1) in enumerate(segs):
             k = len(ln)
             self._a[i, :k], self._d[i, :k], self._len[i, :k] = a, d, ln
+            self._h0[i, :k], self._h1[i, :k] = h0, h1
             self._cum[i, :k] = np.concatenate([[0.0], np.cumsum(ln)[:-1]])
+        legs = [self._legs(i, marks[i]) for i in range(m)]
+        k_max = max(len(g[0]) for g in legs)
+        self._leg = {key: np.zeros((m, k_max)) for key in ("t0", "tm", "ramp", "peak", "dist", "u0")}
+        self._leg["t0"][:] = np.inf
+        self._route = np.where(self.loop, self.length, 2.0 * self.length)    # metres driven in one period
+        self.period = np.zeros(m)
+        self._offset = np.zeros(m)
+        for i, (table, period) in enumerate(legs):
+            for key, col in zip(("t0", "tm", "ramp", "peak", "dist", "u0"), np.array(table).T):
+                self._leg[key][i, :len(col)] = col
+            self.period[i] = period
+            self._offset[i] = self._time_at(i, float(np.mod(self.start[i], self._route[i])))
+
+    def _legs(self, i: int, mark: np.ndarray):
+        """Mover ``i``'s legs as rows (start time, seconds moving, ramp seconds, peak
+        speed, metres, metres along the route where it begins) and its period: from
+        stop to stop along the route (a loop: once round; there and back: out and back
+        again, 2 x its length, stopping at both ends)."""
+        ln, route = float(self.length[i]), float(self.length[i]) * (1 if self.loop[i] else 2)
+        speed, accel = float(self.speed[i]), float(self.accel[i])
+        waits = dict(self.stops[i])
+        if self.loop[i]:
+            stops = [(float(mark[k]), w) for k, w in waits.items()]
+        else:
+            last = len(mark) - 1
+            stops = [(0.0, waits.get(0, 0.0)), (ln, waits.get(last, 0.0))]
+            stops += [(float(mark[k]), w) for k, w in waits.items() if 0 < k < last]
+            stops += [(2.0 * ln - float(mark[k]), w) for k, w in waits.items() if 0 < k < last]
+        if not stops:                                      # round and round at its speed
+            return [(0.0, ln / speed, 0.0, speed, ln, 0.0)], ln / speed
+        stops.sort()
+        rows, t = [], 0.0
+        for j, (u, _) in enumerate(stops):
+            u_next, wait = stops[(j + 1) % len(stops)]
+            dist = (u_next - u) % route or route
+            tm, ramp, peak = _leg(dist, speed, accel)
+            rows.append((t, tm, ramp, peak, dist, u))
+            t += tm + wait
+        return rows, t
+
+    def _time_at(self, i: int, u: float) -> float:
+        """The first time within mover ``i``'s period (measured from its first leg's
+        start) at which it is ``u`` metres along its route."""
+        g = {k: v[i] for k, v in self._leg.items()}
+        route = float(self._route[i])
+        for j in range(int(np.isfinite(g["t0"]).sum())):
+            d = (u - g["u0"][j]) % route
+            if d < g["dist"][j] or (d == 0 and g["dist"][j] == route):
+                tm, ramp, peak, dist = g["tm"][j], g["ramp"][j], g["peak"][j], g["dist"][j]
+                a = peak / ramp if ramp > 0 else 0.0
+                if ramp > 0 and d < 0.5 * a * ramp * ramp:
+                    tau = math.sqrt(2.0 * d / a)
+                elif ramp > 0 and d > dist - 0.5 * a * ramp * ramp:
+                    tau = tm - math.sqrt(2.0 * max(dist - d, 0.0) / a)
+                else:
+                    tau = ramp + (d - 0.5 * a * ramp * ramp) / peak
+                return float(g["t0"][j] + tau)
+        return 0.0
 
     @property
     def count(self) -> int:
@@ -123,26 +333,31 @@ class Movers:
         return state
 
     def _place(self, t: float) -> MoverState:
-        m = self.count
-        s = self.start + self.speed * float(t)
-        direction = np.ones(m)
-        if np.any(self.loop):
-            s = np.where(self.loop, np.mod(s, self.length), s)
-        back = ~self.loop
-        if np.any(back):                                 # there and back: a triangle wave
-            u = np.mod(s, 2 * self.length)
-            going = u <= self.length
-            s = np.where(back, np.where(going, u, 2 * self.length - u), s)
-            direction = np.where(back & ~going, -1.0, 1.0)
-        k = np.maximum((self._cum <= s[:, None]).sum(axis=1) - 1, 0)
-        rows = np.arange(m)
+        pos, heading, vel = self.place_many(np.array([float(t)]))
+        return MoverState(pos[0], heading[0], vel[0])
+
+    def place_many(self, times) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`at` for K times at once: positions (K, M, 2), headings (K, M),
+        velocities (K, M, 2)."""
+        times = np.asarray(times, np.float64).reshape(-1, 1)
+        rows = np.arange(self.count)[None, :]
+        g = self._leg
+        tau = np.mod(times + self._offset[None], self.period[None])                 # (K, M)
+        j = np.maximum((g["t0"][None] <= tau[..., None]).sum(axis=-1) - 1, 0)
+        ramp, peak = g["ramp"][rows, j], g["peak"][rows, j]
+        accel = np.where(ramp > 0, peak / np.maximum(ramp, 1e-12), 0.0)
+        d, v = _along(tau - g["t0"][rows, j], g["tm"][rows, j], ramp, peak, accel, g["dist"][rows, j])
+        u = np.mod(g["u0"][rows, j] + d, self._route[None])
+        back = ~self.loop[None] & (u > self.length[None])          # there and back: coming back
+        s = np.where(back, 2.0 * self.length[None] - u, u)
+        k = np.maximum((self._cum[None] <= s[..., None]).sum(axis=-1) - 1, 0)
         ln = self._len[rows, k]
         f = np.clip((s - self._cum[rows, k]) / np.maximum(ln, 1e-12), 0.0, 1.0)
-        d = self._d[rows, k]
-        pos = self._a[rows, k] + f[:, None] * d
-        unit = d / np.maximum(ln, 1e-12)[:, None] * direction[:, None]
-        heading = np.arctan2(unit[:, 0], unit[:, 1])
-        return MoverState(pos, heading, unit * self.speed[:, None])
+        pos = self._a[rows, k] + f[..., None] * self._d[rows, k]
+        way = self._h0[rows, k] + f * (self._h1[rows, k] - self._h0[rows, k])
+        heading = np.angle(np.exp(1j * np.where(back, way + np.pi, way)))
+        vel = np.stack([np.sin(heading), np.cos(heading)], -1) * v[..., None]
+        return pos, heading, vel
 
     def obstacles(self, t: float | MoverState) -> Obstacles:
         """The movers at time ``t`` (or as in a :class:`MoverState`) as
@@ -162,22 +377,27 @@ class Movers:
                                  st.heading[b], self.height[b]])
         return Obstacles(circles, boxes)
 
-    def time_to_collision(self, t: float, points, velocity, radius, horizon: float):
+    def time_to_collision(self, t: float, points, velocity, radius, horizon: float, step: float = 0.0):
         """For agents at ``points`` (N, 2) walking at ``velocity`` (N, 2) with body
         ``radius`` (N,): the time (N, M) seconds until each would touch each mover if
-        both kept their velocities (0: touching it and closing in; inf: not within
-        ``horizon``, or moving apart), and
-        the separation (N, M, 2) from the mover to the agent at that moment, in the
-        world. A circle: the agents' own quadratic; a box: a ray against the box grown
-        by the radius (its corners square, so a touch at a corner is seen a little early)."""
-        return self._collisions(t, points, velocity, radius, horizon)[:2]
+        it kept its velocity (0: touching it and closing in; inf: not within
+        ``horizon``, or moving apart), and the separation (N, M, 2) from the mover to
+        the agent at that moment, in the world.
 
-    def aside(self, t: float, points, velocity, radius, horizon: float):
+        The mover's way is known (a pure function of time): with ``step`` > 0 seconds it
+        is followed as it turns, slows and stops, the horizon cut into pieces of that
+        length, in each of which the mover drives straight on from where it is then
+        at its velocity then; 0: one piece, straight on from now. In each piece, a
+        circle is the agents' own quadratic, a box a ray against the box grown by the
+        radius (its corners square, so a touch at a corner is seen a little early)."""
+        return self._collisions(t, points, velocity, radius, horizon, step)[:2]
+
+    def aside(self, t: float, points, velocity, radius, horizon: float, step: float = 0.0):
         """The time to collision (N, M) of :meth:`time_to_collision` and the direction
         (N, M, 2 unit vectors) for each agent to step out of each mover's path: the separation
         at impact across the relative velocity; head on, the agent's offset now across
         it; failing that, the agent's right of it."""
-        tau, sep, x, w = self._collisions(t, points, velocity, radius, horizon)
+        tau, sep, x, w = self._collisions(t, points, velocity, radius, horizon, step)
         u = w / np.maximum(np.hypot(w[..., 0], w[..., 1]), 1e-9)[..., None]
         side = sep - (sep * u).sum(-1, keepdims=True) * u
         now = x - (x * u).sum(-1, keepdims=True) * u
@@ -186,52 +406,71 @@ class Movers:
                         np.where(np.hypot(now[..., 0], now[..., 1])[..., None] > 0.05, now, right))
         return tau, side / np.maximum(np.hypot(side[..., 0], side[..., 1]), 1e-9)[..., None]
 
-    def _collisions(self, t, points, velocity, radius, horizon):
+    def _collisions(self, t, points, velocity, radius, horizon, step=0.0):
         """:meth:`time_to_collision`'s (tau, separation at impact), with the offsets
-        (N, M, 2) mover -> agent now and the relative velocities."""
-        st = self.at(t)
+        (N, M, 2) mover -> agent now and the relative velocities (N, M, 2) in the piece
+        of the collision (the first piece's where there is none)."""
         p = np.asarray(points, np.float64)
         v = np.asarray(velocity, np.float64)
-        r = np.asarray(radius, np.float64)[:, None]
-        x = p[:, None, :] - st.position[None]                     # (N, M, 2) mover -> agent
-        w = v[:, None, :] - st.velocity[None]                     # relative velocity
-        tau = np.full(x.shape[:2], np.inf)
+        r = np.asarray(radius, np.float64)[:, None, None]
+        pieces = max(1, math.ceil(horizon / step - 1e-9)) if step > 0 else 1
+        t0 = np.arange(pieces) * (horizon / pieces)                          # (K,) piece starts
+        span = horizon / pieces
+        if pieces == 1:
+            st = self.at(t)
+            mpos, mhead, mvel = st.position[None], st.heading[None], st.velocity[None]
+        else:
+            mpos, mhead, mvel = self.place_many(t + t0)
+        # (N, K, M, 2): mover -> agent at each piece's start, and the relative velocity
+        x = p[:, None, None, :] + v[:, None, None, :] * t0[None, :, None, None] - mpos[None]
+        w = v[:, None, None, :] - mvel[None]
+        local = np.full(x.shape[:3], np.inf)                                 # time into the piece
         c = self._circle
+        first = (np.arange(pieces) == 0)[None, :, None]
         if np.any(c):
-            xc, wc = x[:, c], w[:, c]
-            rr = r + self.sizes[None, c, 0]
+            xc, wc = x[:, :, c], w[:, :, c]
+            rr = r + self.sizes[None, None, c, 0]
             a = (wc ** 2).sum(-1)
             bb = (xc * wc).sum(-1)
             cc = (xc ** 2).sum(-1) - rr ** 2
             disc = bb * bb - a * cc
             ok = (a > 1e-9) & (disc > 0) & (cc > 0)
             root = np.where(ok, (-bb - np.sqrt(np.where(ok, disc, 0.0))) / np.where(ok, a, 1.0), np.inf)
-            root = np.where((cc <= 0) & (bb < 0), 0.0, root)          # touching and closing: now
-            tau[:, c] = np.where(root >= 0, root, np.inf)
+            root = np.where((cc <= 0) & (bb < 0) & first, 0.0, root)      # touching and closing: now
+            local[:, :, c] = np.where(root >= 0, root, np.inf)
         b = ~c
         if np.any(b):
-            h = st.heading[None, b]
-            lx, lz = _yaw_rotate(-h, x[:, b, 0], x[:, b, 1])         # into the box's frame
-            ux, uz = _yaw_rotate(-h, w[:, b, 0], w[:, b, 1])
-            ex = 0.5 * self.sizes[None, b, 0] + r
-            ez = 0.5 * self.sizes[None, b, 1] + r
+            h = mhead[None, :, b]
+            lx, lz = _yaw_rotate(-h, x[:, :, b, 0], x[:, :, b, 1])         # into the box's frame
+            ux, uz = _yaw_rotate(-h, w[:, :, b, 0], w[:, :, b, 1])
+            ex = 0.5 * self.sizes[None, None, b, 0] + r
+            ez = 0.5 * self.sizes[None, None, b, 1] + r
             inside = (np.abs(lx) < ex) & (np.abs(lz) < ez)
             t_near = np.full(lx.shape, -np.inf)
             t_far = np.full(lx.shape, np.inf)
             for q, u, e in ((lx, ux, ex), (lz, uz, ez)):            # slabs of the grown box
                 moving = np.abs(u) > 1e-9
                 su = np.where(moving, u, 1.0)
-                t0, t1 = (-e - q) / su, (e - q) / su
-                lo, hi = np.minimum(t0, t1), np.maximum(t0, t1)
+                lo0, hi0 = (-e - q) / su, (e - q) / su
+                lo, hi = np.minimum(lo0, hi0), np.maximum(lo0, hi0)
                 lo = np.where(moving, lo, np.where(np.abs(q) < e, -np.inf, np.inf))
                 hi = np.where(moving, hi, np.where(np.abs(q) < e, np.inf, -np.inf))
                 t_near, t_far = np.maximum(t_near, lo), np.minimum(t_far, hi)
             hit = (t_near <= t_far) & (t_near > 0) & ~inside
             closing = (lx * ux + lz * uz) < 0
-            tau[:, b] = np.where(hit, t_near, np.where(inside & closing, 0.0, np.inf))
+            local[:, :, b] = np.where(hit, t_near, np.where(inside & closing & first, 0.0, np.inf))
+        if pieces > 1:                                   # a piece answers for its own span only
+            local = np.where(local <= span, local, np.inf)
+        when = t0[None, :, None] + local                                     # (N, K, M)
+        k = np.argmin(when, axis=1)                                          # the first piece hit
+        n_idx, m_idx = np.arange(len(p))[:, None], np.arange(self.count)[None, :]
+        tau = when[n_idx, k, m_idx]
         tau = np.where(tau < horizon, tau, np.inf)
-        sep = x + w * np.where(np.isfinite(tau), tau, 0.0)[..., None]
-        return tau, sep, x, w
+        xk, wk = x[n_idx, k, m_idx], w[n_idx, k, m_idx]
+        lk = local[n_idx, k, m_idx]
+        sep = xk + wk * np.where(np.isfinite(tau), lk, 0.0)[..., None]
+        wk = np.where(np.isfinite(tau)[..., None], wk, w[:, 0])
+        return tau, sep, x[:, 0], wk
 
 
 def parse_movers(items, source: str) -> Movers | None:
@@ -241,38 +480,49 @@ def parse_movers(items, source: str) -> Movers | None:
         return None
     if not isinstance(items, list):
         raise NavigationError(f"{source}: movers must be a list")
-    shapes, sizes, paths, speed, loop, start, height = [], [], [], [], [], [], []
+    keys = ("shapes", "sizes", "paths", "speed", "loop", "start", "height", "accel", "turn_radius", "stops")
+    cols = {k: [] for k in keys}
     for i, mv in enumerate(items):
         what = f"{source}: mover {i}"
         if not isinstance(mv, dict) or ("circle" in mv) == ("box" in mv):
             raise NavigationError(f"{what}: expected an object with either \"circle\" or \"box\"")
-        extra = set(mv) - {"circle", "box", "path", "speed", "loop", "start", "height"}
+        extra = set(mv) - {"circle", "box", "path", "speed", "loop", "start", "height", "accel",
+                           "turn_radius", "stops"}
         if extra:
             raise NavigationError(f"{what}: unknown key(s) {sorted(extra)}")
         if "path" not in mv or "speed" not in mv:
             raise NavigationError(f"{what}: needs a \"path\" ([[x, z], ...]) and a \"speed\" (m/s)")
+        one = {}
         if "circle" in mv:
-            shapes.append("circle")
-            sizes.append([_numbers([mv["circle"]], 1, f"{what}: circle (radius)")[0], 0.0])
+            one["shapes"] = "circle"
+            one["sizes"] = [_numbers([mv["circle"]], 1, f"{what}: circle (radius)")[0], 0.0]
         else:
-            shapes.append("box")
-            sizes.append(_numbers(mv["box"], 2, f"{what}: box [size_x, size_z]"))
+            one["shapes"] = "box"
+            one["sizes"] = _numbers(mv["box"], 2, f"{what}: box [size_x, size_z]")
         pts = mv["path"]
         if not isinstance(pts, list) or len(pts) < 2:
             raise NavigationError(f"{what}: path must be a list of two or more [x, z] points")
-        paths.append([_numbers(p, 2, f"{what}: path point {k}") for k, p in enumerate(pts)])
-        speed.append(_numbers([mv["speed"]], 1, f"{what}: speed")[0])
+        one["paths"] = [_numbers(p, 2, f"{what}: path point {k}") for k, p in enumerate(pts)]
+        one["speed"] = _numbers([mv["speed"]], 1, f"{what}: speed")[0]
         lp = mv.get("loop", True)
         if not isinstance(lp, bool):
             raise NavigationError(f"{what}: loop must be true or false")
-        loop.append(lp)
-        start.append(_numbers([mv.get("start", 0.0)], 1, f"{what}: start")[0])
-        height.append(_numbers([mv.get("height", 1.6)], 1, f"{what}: height")[0])
+        one["loop"] = lp
+        for key, default in (("start", 0.0), ("height", 1.6), ("accel", 1.0), ("turn_radius", math.nan)):
+            one[key] = _numbers([mv[key]], 1, f"{what}: {key}")[0] if key in mv else default
+        stops = mv.get("stops", [])
+        if not isinstance(stops, list) or not all(
+                isinstance(s, dict) and set(s) == {"point", "wait"} for s in stops):
+            raise NavigationError(f"{what}: stops must be a list of {{\"point\": index, \"wait\": seconds}}")
+        one["stops"] = [(_numbers([s["point"]], 1, f"{what}: stop point")[0],
+                         _numbers([s["wait"]], 1, f"{what}: stop wait")[0]) for s in stops]
         try:
-            Movers(shapes[-1:], sizes[-1:], paths[-1:], speed[-1:], loop[-1:], start[-1:], height[-1:])
+            Movers(*([one[k]] for k in keys))
         except NavigationError as exc:
             raise NavigationError(f"{what}: {str(exc).split(': ', 1)[-1]}") from None
-    return Movers(shapes, sizes, paths, speed, loop, start, height)
+        for k in keys:
+            cols[k].append(one[k])
+    return Movers(*(cols[k] for k in keys))
 
 
-__all__ = ["MoverState", "Movers", "parse_movers"]
+__all__ = ["MoverState", "Movers", "parse_movers", "rounded_path"]

@@ -9,15 +9,13 @@ import json
 
 import numpy as np
 import pytest
+from mover_crowd import SQUARE, simulate_among_movers
 
 from motions.defaults import default_clips
 from runtime.animation import LocomotionClips
-from runtime.crowd import Crowd, CrowdError, SteeringSettings
-from runtime.locomotion import Locomotion
+from runtime.crowd import CrowdError, SteeringSettings
 from runtime.movers import Movers, parse_movers
 from runtime.navigation import NavigationError, parse_scene
-
-SQUARE = [[-10, -9], [10, -9], [10, 9], [-10, 9]]
 
 
 @pytest.fixture(scope="module")
@@ -26,8 +24,9 @@ def clips():
 
 
 def test_movers_follow_their_paths_at_their_speeds():
+    # sharp corners and no ramps: the path's own geometry at constant speeds
     m = Movers(["box", "circle"], [[1.4, 2.6], [0.5, 0.0]], [SQUARE, [[0, 0], [0, 5]]], [2.0, 1.0],
-               loop=[True, False], start=[0.0, 1.0])
+               loop=[True, False], start=[0.0, 1.0], accel=np.inf, turn_radius=0.0)
     assert m.length.tolist() == [76.0, 5.0]
     st = m.at(2.5)                                  # 5 m along the first side, going +X
     assert np.allclose(st.position, [[-5, -9], [0, 3.5]])
@@ -47,6 +46,60 @@ def test_movers_follow_their_paths_at_their_speeds():
     assert m.reach == pytest.approx([0.5 * np.hypot(1.4, 2.6), 0.5])
 
 
+def test_movers_round_their_corners_ramp_their_speed_and_wait_at_their_stops():
+    dt = 1 / 30
+    t = np.arange(0, 200, dt)
+    # a cart (2.6 m long: corners of 2.6 m radius) round the square, stopping 12 s at
+    # its third corner, and a tram there and back along three points, 20 s at the middle
+    tram = [[-12, 0], [0, 4], [12, 0]]
+    m = Movers(["box", "box"], [[1.4, 2.6], [2.4, 12.0]], [SQUARE, tram], [2.0, 3.0], loop=[True, False],
+               start=[5.0, 0.0], accel=[1.0, 1.0], turn_radius=[None, 6.0],
+               stops=[[(2, 12.0)], [(1, 20.0)]])
+    states = [m.at(x) for x in t]
+    pos = np.array([s.position for s in states])
+    vel = np.array([s.velocity for s in states])
+    head = np.array([s.heading for s in states])
+    speed = np.hypot(vel[..., 0], vel[..., 1])
+    # speeds: never above the mover's, changing no faster than its accel
+    assert speed.max(0) == pytest.approx([2.0, 3.0]) and (speed.max(0) <= [2.0 + 1e-9, 3.0 + 1e-9]).all()
+    assert (np.abs(np.diff(speed, axis=0)).max(0) / dt <= 1.0 + 1e-6).all()
+    # the positions move as the velocities say (within the corners' chords)
+    step = np.hypot(*np.diff(pos, axis=0).transpose(2, 0, 1)) / dt
+    assert np.abs(step - 0.5 * (speed[1:] + speed[:-1])).max() < 0.02
+    # heading turns smoothly round the corners: at most 2 m/s / 2.6 m = 44 deg/s (+ chords)
+    turn = np.degrees(np.abs(np.angle(np.exp(1j * np.diff(head, axis=0))))) / dt
+    moving = (speed[1:] > 0.05) & (speed[:-1] > 0.05)
+    assert turn[:, 0][moving[:, 0]].max() < 60.0
+    # it cuts each corner: nearest to (10, -9) is r (sqrt 2 - 1) = 1.08 m off it
+    near = np.hypot(*(pos[:, 0] - [10, -9]).T).min()
+    assert near == pytest.approx(2.6 * (np.sqrt(2) - 1), abs=0.02)
+    # the cart stands 12 s at the middle of its third corner's arc, once a lap
+    still = speed[:, 0] < 1e-9
+    runs = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], still, [0]]).astype(int))).reshape(-1, 2), axis=1)
+    assert np.allclose(runs[:, 0] * dt, 12.0, atol=2 * dt) and len(runs) >= 3
+    arc_middle = np.array([10, 9]) + 2.6 * (np.sqrt(2) - 1) / np.sqrt(2) * np.array([-1, -1])
+    assert np.allclose(pos[still, 0], arc_middle, atol=1e-6)
+    # one lap: the rounded length at 2 m/s, a ramp's extra second each way, the wait
+    assert m.period[0] == pytest.approx(m.length[0] / 2.0 + 2.0 / 1.0 + 12.0)
+    # start: 5 m along the rounded route from point 0 (the middle of corner 0's arc)
+    assert m.length[0] == pytest.approx(76 - 4 * 2.6 * (2 - np.pi / 2), abs=0.05)
+    q = m.routes[0]
+    assert np.allclose(q[0], [-10, -9] + 2.6 * (np.sqrt(2) - 1) / np.sqrt(2) * np.array([1, 1]))
+    cum = np.concatenate([[0], np.cumsum(np.hypot(*np.diff(q, axis=0).T))])
+    k = np.searchsorted(cum, 5.0) - 1
+    at5 = q[k] + (5.0 - cum[k]) / (cum[k + 1] - cum[k]) * (q[k + 1] - q[k])
+    assert np.allclose(pos[0, 0], at5)
+    # the tram stands 20 s at its middle point (the top of its arc) going out and coming
+    # back, and turns round at its ends, standing nowhere else
+    tram_still = speed[:, 1] < 1e-9
+    x = np.round(pos[tram_still, 1, 0], 6)
+    assert np.isin(x, [-12.0, 0.0, 12.0]).all()
+    middle = np.diff(np.flatnonzero(np.diff(np.concatenate([[0], tram_still & (np.abs(pos[:, 1, 0]) < 1e-6),
+                                                            [0]]).astype(int))).reshape(-1, 2), axis=1)[:, 0]
+    assert len(middle) >= 3 and np.allclose(middle[:-1] * dt, 20.0, atol=2 * dt)
+    assert m.period[1] == pytest.approx(2 * m.length[1] / 3.0 + 4 * 3.0 / 1.0 + 2 * 20.0)
+
+
 def test_time_to_collision_is_the_geometrys():
     m = Movers(["box", "circle"], [[1.4, 2.6], [1.0, 0.0]], [[[0, 0], [20, 0]], [[0, 10], [20, 10]]], [2.0, 1.0])
     pts = np.array([[5.0, 0.0], [4.0, 3.0], [30.0, 30.0], [6.0, 10.0]])
@@ -62,13 +115,43 @@ def test_time_to_collision_is_the_geometrys():
     assert np.isinf(tau[0, 1]) and np.isinf(tau[3, 0])
 
 
+def test_agents_foresee_a_cart_turning_and_a_tram_leaving_its_stop():
+    # a cart (2 m/s) turning left on a 3 m arc at (0, 0), and a tram (12 m long, 3 m/s,
+    # 1 m/s^2) standing 10 s at the end of its line before it drives back
+    m = Movers(["box", "box"], [[1.4, 2.6], [2.4, 12.0]], [[[-10, 0], [0, 0], [0, 10]], [[0, 20], [30, 20]]],
+               [2.0, 3.0], loop=False, accel=[np.inf, 1.0], turn_radius=3.0, stops=[[], [(1, 10.0)]])
+    # at 3 s the cart is at (-4, 0) heading +X and the tram stands at (30, 20) (it
+    # arrived at 13 s); one person stands on the cart's way out of the turn, at (0, 5),
+    # one 2 m behind the tram
+    pts, vel, r = np.array([[0.0, 5.0], [21.7, 20.0]]), np.zeros((2, 2)), np.full(2, 0.3)
+    assert np.allclose(m.at(3.0).position[0], [-4, 0]) and np.allclose(m.at(15.0).position[1], [30, 20])
+    straight, _ = m.time_to_collision(3.0, pts[:1], vel[:1], r[:1], horizon=12.0)
+    assert np.isinf(straight).all()                    # straight on at +X it would miss them
+    tau, sep = m.time_to_collision(3.0, pts[:1], vel[:1], r[:1], horizon=12.0, step=0.25)
+    # the way it drives: 1 m, the 3 m arc (4.71 m), then up to 5 - 1.3 - 0.3 = 3.4 m
+    assert tau[0, 0] == pytest.approx((1 + 1.5 * np.pi + 0.4) / 2.0, abs=0.01)
+    assert np.allclose(sep[0, 0], [0, 1.6], atol=0.01)
+    assert np.isinf(m.time_to_collision(15.0, pts[1:], vel[1:], r[1:], horizon=12.0)[0]).all()
+    tau, sep = m.time_to_collision(15.0, pts[1:], vel[1:], r[1:], horizon=12.0, step=0.25)
+    assert tau[0, 1] == pytest.approx(8.0 + 2.0)       # 8 s more standing, 2 m at 1 m/s^2
+    assert np.allclose(sep[0, 1], [-6.3, 0])
+    with pytest.raises(CrowdError):
+        SteeringSettings(mover_step=-0.1)
+
+
 def test_scene_files_with_movers_read_back_and_name_their_errors():
-    layout = parse_scene({"movers": [{"box": [1.4, 2.6], "path": SQUARE, "speed": 1.8, "start": 38},
+    layout = parse_scene({"movers": [{"box": [1.4, 2.6], "path": SQUARE, "speed": 1.8, "start": 38,
+                                      "turn_radius": 0},
                                      {"circle": 0.45, "path": [[-13, 3], [13, 3]], "speed": 0.7,
-                                      "loop": False, "height": 0.4}]})
+                                      "loop": False, "height": 0.4},
+                                     {"box": [2.4, 12], "path": [[-12, 0], [0, 4], [12, 0]], "speed": 3,
+                                      "accel": 0.8, "turn_radius": 6, "stops": [{"point": 1, "wait": 20}]}]})
     mv = layout.movers
-    assert mv.count == 2 and mv.shapes == ["box", "circle"] and mv.loop.tolist() == [True, False]
-    assert np.allclose(mv.at(0.0).position, [[10, 9], [-13, 3]])
+    assert mv.count == 3 and mv.shapes == ["box", "circle", "box"] and mv.loop.tolist() == [True, False, True]
+    assert np.allclose(mv.at(0.0).position[:2], [[10, 9], [-13, 3]])
+    assert mv.turn_radius.tolist() == [0.0, 0.0, 6.0] and mv.accel.tolist() == [1.0, 1.0, 0.8]
+    assert mv.stops == [[], [], [(1, 20.0)]]
+    assert parse_scene({"movers": [{"box": [1.4, 2.6], "path": SQUARE, "speed": 1}]}).movers.turn_radius[0] == 2.6
     bad = {
         "mover 0: needs a \"path\"": [{"circle": 1.0, "speed": 1.0}],
         "mover 0: expected an object with either": [{"circle": 1.0, "box": [1, 1], "path": SQUARE, "speed": 1}],
@@ -80,6 +163,15 @@ def test_scene_files_with_movers_read_back_and_name_their_errors():
         "mover 0: unknown key(s) ['yaw']": [{"box": [1, 2], "path": SQUARE, "speed": 1, "yaw": 3}],
         "mover 0: box [size_x, size_z]": [{"box": [1, 2, 3], "path": SQUARE, "speed": 1}],
         "mover 0: path point 1": [{"circle": 1.0, "path": [[0, 0], [1, "a"]], "speed": 1}],
+        "mover 0: accel must be > 0": [{"circle": 1.0, "path": SQUARE, "speed": 1, "accel": 0}],
+        "mover 0: turn_radius must be metres >= 0": [{"box": [1, 2], "path": SQUARE, "speed": 1, "turn_radius": -1}],
+        "mover 0: stop at point 4: its path has points 0 to 3": [
+            {"circle": 1.0, "path": SQUARE, "speed": 1, "stops": [{"point": 4, "wait": 3}]}],
+        "mover 0: stop at point 1: wait must be seconds >= 0": [
+            {"circle": 1.0, "path": SQUARE, "speed": 1, "stops": [{"point": 1, "wait": -3}]}],
+        "mover 0: two stops at point 1": [
+            {"circle": 1.0, "path": SQUARE, "speed": 1, "stops": [{"point": 1, "wait": 3}, {"point": 1, "wait": 2}]}],
+        "mover 0: stops must be a list of": [{"circle": 1.0, "path": SQUARE, "speed": 1, "stops": [[1, 3]]}],
     }
     for message, movers in bad.items():
         with pytest.raises(NavigationError) as info:
@@ -90,39 +182,9 @@ def test_scene_files_with_movers_read_back_and_name_their_errors():
         SteeringSettings(mover_strength=-1.0)
 
 
-def _simulate(clips, strength, seconds=30.0, dt=1 / 30, seed=0):
-    """~200 agents with random goals in a 24 m square, two carts (1.4 x 2.6 m, 1.8 m/s)
-    round a 20 x 18 m loop and a robot (0.45 m) back and forth across it. Returns the
-    metres of push the movers made (bodies' depth in a mover after each step, before
-    the projection), the agents pushed more than 5 cm in a step, the deepest any body
-    was left after the projection and the worst overlap between bodies."""
-    rng = np.random.default_rng(seed)
-    mv = Movers(["box", "box", "circle"], [[1.4, 2.6], [1.4, 2.6], [0.45, 0.0]],
-                [SQUARE, SQUARE, [[-11, 2], [11, 2]]], [1.8, 1.8, 0.7], loop=[True, True, False],
-                start=[0.0, 38.0, 0.0])
-    pos = rng.uniform(-11, 11, (220, 2))
-    pos = pos[mv.obstacles(0.0).signed_distance(pos)[0] > 0.6]
-    n = len(pos)
-    crowd = Crowd(pos, 0.25, rng.uniform(1.0, 1.4, n), seed=seed, movers=mv,
-                  settings=SteeringSettings(bounds=(-12, -12, 12, 12), mover_strength=strength))
-    loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position, rng.uniform(-np.pi, np.pi, n))
-    crowd.position = loco.position
-    pushed, hit, deepest, worst = 0.0, set(), 0.0, 0.0
-    for _ in range(int(seconds / dt)):
-        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
-        depth = crowd.mover_depth()
-        pushed += float(depth.sum())
-        hit.update(np.flatnonzero(depth > 0.05).tolist())
-        crowd.resolve_overlaps()
-        deepest = max(deepest, float(crowd.mover_depth().max()))
-        o = crowd.overlaps()
-        worst = max(worst, float(o.max()) if len(o) else 0.0)
-    return pushed, len(hit), deepest, worst, n
-
-
 def test_a_crowd_steps_aside_from_carts_and_is_never_left_inside_one(clips):
-    base = _simulate(clips, 0.0)
-    ours = _simulate(clips, SteeringSettings().mover_strength)
+    base = simulate_among_movers(clips, mover_strength=0.0)
+    ours = simulate_among_movers(clips)
     print(f"\n{ours[4]} agents, 30 s among two carts and a robot: the movers pushed bodies {ours[0]:.1f} m "
           f"({ours[1]} agents more than 5 cm in a step); only pushed out by the projection: "
           f"{base[0]:.1f} m ({base[1]} agents); deepest left in a mover {max(base[2], ours[2]) * 1000:.3f} mm")
@@ -139,7 +201,7 @@ def test_a_recorded_crowd_shows_its_carts_where_they_are(tmp_path, monkeypatch):
 
     monkeypatch.setenv("AVATAR_LIBRARY", str(tmp_path / "no-library"))
     scene = {"bounds": [-8, -8, 8, 8], "waypoints": [[-6, -6], [6, 6], [-6, 6], [6, -6]],
-             "movers": [{"box": [1.6, 3.0], "path": [[-5, 0], [5, 0]], "speed": 4.0, "loop": False,
+             "movers": [{"box": [1.6, 3.0], "path": [[-5, 0], [5, 0]], "speed": 4.0, "loop": False, "accel": 1000,
                          "height": 1.8}]}
     path = tmp_path / "carts.json"
     path.write_text(json.dumps(scene))

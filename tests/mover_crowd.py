@@ -1,0 +1,43 @@
+"""A crowd among carts and a robot, shared by tests/test_movers.py and
+benchmarks/bench_navigation.py (which measures it over more seeds)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from runtime.crowd import Crowd, SteeringSettings
+from runtime.locomotion import Locomotion
+from runtime.movers import Movers
+
+SQUARE = [[-10, -9], [10, -9], [10, 9], [-10, 9]]
+
+
+def simulate_among_movers(clips, seconds=30.0, dt=1 / 30, seed=0, **steering):
+    """~200 agents with random goals in a 24 m square, two carts (1.4 x 2.6 m, 1.8 m/s)
+    round a 20 x 18 m loop and a robot (0.45 m) back and forth across it, the crowd
+    steered with :class:`runtime.crowd.SteeringSettings` as given. Returns the
+    metres of push the movers made (bodies' depth in a mover after each step, before
+    the projection), the agents pushed more than 5 cm in a step, the deepest any body
+    was left after the projection and the worst overlap between bodies."""
+    rng = np.random.default_rng(seed)
+    mv = Movers(["box", "box", "circle"], [[1.4, 2.6], [1.4, 2.6], [0.45, 0.0]],
+                [SQUARE, SQUARE, [[-11, 2], [11, 2]]], [1.8, 1.8, 0.7], loop=[True, True, False],
+                start=[0.0, 38.0, 0.0])
+    pos = rng.uniform(-11, 11, (220, 2))
+    pos = pos[mv.obstacles(0.0).signed_distance(pos)[0] > 0.6]
+    n = len(pos)
+    crowd = Crowd(pos, 0.25, rng.uniform(1.0, 1.4, n), seed=seed, movers=mv,
+                  settings=SteeringSettings(bounds=(-12, -12, 12, 12), **steering))
+    loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position, rng.uniform(-np.pi, np.pi, n))
+    crowd.position = loco.position
+    pushed, hit, deepest, worst = 0.0, set(), 0.0, 0.0
+    for _ in range(int(seconds / dt)):
+        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+        depth = crowd.mover_depth()
+        pushed += float(depth.sum())
+        hit.update(np.flatnonzero(depth > 0.05).tolist())
+        crowd.resolve_overlaps()
+        deepest = max(deepest, float(crowd.mover_depth().max()))
+        o = crowd.overlaps()
+        worst = max(worst, float(o.max()) if len(o) else 0.0)
+    return pushed, len(hit), deepest, worst, n
