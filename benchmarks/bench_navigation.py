@@ -29,7 +29,10 @@
    (tests/mover_crowd.py), over ``--seeds`` seeds, stepping aside from where each
    mover will be as it turns and ramps (``SteeringSettings.mover_step``, the default
    0.25 s, and 0.1 s) against straight on from now (0), and only pushed out of them
-   by the overlap projection: metres of push and agents pushed more than 5 cm.
+   by the overlap projection: metres of push and agents pushed more than 5 cm. Then
+   ~150 agents for 40 s across a tram's line: waiting for it to pass
+   (``SteeringSettings.mover_wait``, the default 3 s) against stepping aside only,
+   with the goals reached.
 """
 
 from __future__ import annotations
@@ -227,16 +230,28 @@ def movers_cost(path: Path, count: int = 150, frames: int = 300) -> None:
 def foresight(clips, seeds: int) -> None:
     """Section 5 (module doc)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from mover_crowd import simulate_among_movers
+    from mover_crowd import simulate_among_movers, tram
 
     runs = {"projection only": {"mover_strength": 0.0}, "straight on (0 s)": {"mover_step": 0.0},
             "foreseen, 0.1 s": {"mover_step": 0.1}, "foreseen, 0.25 s": {}}
     print(f"\n5. ~216 agents among two carts and a robot, 30 s, seeds 1-{seeds}: push the movers made")
     for name, steering in runs.items():
-        r = np.array([simulate_among_movers(clips, seed=s, **steering)[:2] for s in range(1, seeds + 1)])
-        each = " ".join(f"{x:.1f}" for x in r[:, 0])
-        print(f"  {name:18s}: {r[:, 0].sum():7.1f} m in all (per seed {each}), "
-              f"{int(r[:, 1].sum())} agents more than 5 cm in a step")
+        r = np.array([simulate_among_movers(clips, seed=s, **steering) for s in range(1, seeds + 1)])
+        _push_line(name, r)
+    runs = {"projection only": {"mover_strength": 0.0}, "stepping aside": {"mover_wait": 0.0},
+            "waiting, 2 s": {"mover_wait": 2.0}, "waiting, 3 s": {}}
+    print(f"  ~150 agents across a tram's line (16 m, 4 m/s), 40 s, seeds 1-{seeds}")
+    for name, steering in runs.items():
+        r = np.array([simulate_among_movers(clips, 40.0, seed=s, movers=tram, count=150, **steering)
+                      for s in range(1, seeds + 1)])
+        _push_line(name, r)
+
+
+def _push_line(name: str, r: np.ndarray) -> None:
+    each = " ".join(f"{x:.1f}" for x in r[:, 0])
+    print(f"  {name:18s}: {r[:, 0].sum():7.1f} m in all (per seed {each}), {int(r[:, 1].sum())} agents "
+          f"more than 5 cm in a step, {int(r[:, 5].sum())} goals reached, deepest left in a mover "
+          f"{1000 * r[:, 2].max():.3f} mm")
 
 
 if __name__ == "__main__":

@@ -518,3 +518,79 @@ def obstacle_distance(px, pz, circles, boxes, out_d, out_n):
         out_d[i] = best
         out_n[i, 0] = bnx
         out_n[i, 1] = bnz
+
+
+@njit(**opts)
+def mover_collisions(px, pz, vx, vz, radius, t0, span, horizon, cut, mpx, mpz, mhead, mvx, mvz,
+                     circle, size_x, size_z, out_tau, out_sep, out_x, out_w):
+    """:meth:`runtime.movers.Movers._collisions` for N agents and M movers over K
+    pieces of the horizon starting at ``t0`` (K,), the movers' positions, headings and
+    velocities at each piece's start (K, M): the first piece in which each pair
+    touches ends the search (the pieces come in time order and each answers for its
+    own ``span`` only, when ``cut``). Writes tau (N, M), the separation at impact, the
+    offset now and the relative velocity of the piece hit (N, M, 2)."""
+    n, m, kk = px.shape[0], mpx.shape[1], t0.shape[0]
+    for a in range(n):
+        r = radius[a]
+        for b in range(m):
+            tau = np.inf
+            sx = sz = 0.0
+            w0x = vx[a] - mvx[0, b]
+            w0z = vz[a] - mvz[0, b]
+            hx, hz = w0x, w0z
+            for k in range(kk):
+                xx = px[a] + vx[a] * t0[k] - mpx[k, b]
+                xz = pz[a] + vz[a] * t0[k] - mpz[k, b]
+                wx = vx[a] - mvx[k, b]
+                wz = vz[a] - mvz[k, b]
+                local = np.inf
+                if circle[b]:
+                    rr = r + size_x[b]
+                    aa = wx * wx + wz * wz
+                    bb = xx * wx + xz * wz
+                    cc = xx * xx + xz * xz - rr * rr
+                    disc = bb * bb - aa * cc
+                    if aa > 1e-9 and disc > 0 and cc > 0:
+                        local = (-bb - math.sqrt(disc)) / aa
+                    if cc <= 1e-6 * rr and (bb < 0 or k > 0):
+                        local = 0.0
+                    if local < 0:
+                        local = np.inf
+                else:
+                    c, s = math.cos(-mhead[k, b]), math.sin(-mhead[k, b])
+                    lx, lz = c * xx + s * xz, -s * xx + c * xz
+                    ux, uz = c * wx + s * wz, -s * wx + c * wz
+                    ex = 0.5 * size_x[b] + r
+                    ez = 0.5 * size_z[b] + r
+                    inside = abs(lx) < ex + 1e-6 and abs(lz) < ez + 1e-6
+                    t_near, t_far = -np.inf, np.inf
+                    for axis in range(2):
+                        q, u, e = (lx, ux, ex) if axis == 0 else (lz, uz, ez)
+                        if abs(u) > 1e-9:
+                            lo0, hi0 = (-e - q) / u, (e - q) / u
+                            lo, hi = min(lo0, hi0), max(lo0, hi0)
+                        elif abs(q) < e:
+                            lo, hi = -np.inf, np.inf
+                        else:
+                            lo, hi = np.inf, -np.inf
+                        t_near, t_far = max(t_near, lo), min(t_far, hi)
+                    if t_near <= t_far and t_near > 0 and not inside:
+                        local = t_near
+                    elif inside and (lx * ux + lz * uz < 0 or k > 0):
+                        local = 0.0
+                if cut and local > span:
+                    local = np.inf
+                if local < np.inf:
+                    when = t0[k] + local
+                    if when < horizon:
+                        tau = when
+                        sx, sz = xx + wx * local, xz + wz * local
+                        hx, hz = wx, wz
+                    break
+            out_tau[a, b] = tau
+            if tau == np.inf:
+                sx = px[a] - mpx[0, b]
+                sz = pz[a] - mpz[0, b]
+            out_sep[a, b, 0], out_sep[a, b, 1] = sx, sz
+            out_x[a, b, 0], out_x[a, b, 1] = px[a] - mpx[0, b], pz[a] - mpz[0, b]
+            out_w[a, b, 0], out_w[a, b, 1] = (hx, hz) if tau < np.inf else (w0x, w0z)

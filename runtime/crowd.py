@@ -84,8 +84,14 @@ class SteeringSettings:
         group's line (0: members share goals and pace but keep no formation).
     mover_strength: the avoidance of moving obstacles (:mod:`runtime.movers`) as a
         multiple of ``avoid_strength``: an agent that would touch one within
-        ``time_horizon`` steps aside from its path, the whole way (a mover does not
-        yield); 0: bodies are only pushed out of movers by the overlap projection.
+        ``time_horizon`` (seen as far off as the two could close in that time, a tram
+        from 10 m and more) steps aside from its path, the whole way (a mover does not
+        yield); 0: bodies are only pushed out of movers by the overlap projection, and
+        nobody waits for them.
+    mover_wait: seconds: an agent whose way would meet a mover within this time where
+        standing would not (it is about to pass in front, or drives on ahead) slows,
+        and stands within the last 0.5 s, waiting for it to pass, as people wait at the
+        kerb for a tram; 0: steps aside only.
     mover_step: seconds: agents foresee a mover's way as it is (it turns, slows,
         stops: :meth:`runtime.movers.Movers.time_to_collision`), piece by piece of this
         length over ``time_horizon``; 0: straight on at its velocity now.
@@ -112,6 +118,7 @@ class SteeringSettings:
     headway_time: float = 0.4
     mover_strength: float = 2.0
     mover_step: float = 0.25
+    mover_wait: float = 3.0
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -128,6 +135,8 @@ class SteeringSettings:
             raise CrowdError(f"headway_time {self.headway_time}: expected seconds >= 0")
         if not self.mover_strength >= 0:
             raise CrowdError(f"mover_strength {self.mover_strength}: expected >= 0")
+        if not self.mover_wait >= 0:
+            raise CrowdError(f"mover_wait {self.mover_wait}: expected seconds >= 0")
         if not self.mover_step >= 0:
             raise CrowdError(f"mover_step {self.mover_step}: expected seconds >= 0")
 
@@ -368,7 +377,8 @@ class Crowd:
                     speed = np.minimum(speed, fast[:, 4] / s.headway_time)
             elif s.headway_time > 0:
                 speed = np.minimum(speed, self._headway_speed(way, j, valid))
-        want = way * speed[:, None] + self._keep_together(way)
+        pref = way * speed[:, None]                                # the way each would walk
+        want = pref + self._keep_together(way)
         # wandering
         self.wander += self.rng.normal(0.0, s.wander_rate * np.sqrt(max(dt, 1e-9)), n)
         self.wander = np.clip(self.wander, -1.2, 1.2)
@@ -426,46 +436,71 @@ class Crowd:
                 sd, nrm = self.navigation.obstacles.signed_distance(p[close])
                 pen = np.maximum(reach[close] - sd, 0.0)
                 want[close] += s.separation_strength * pen[:, None] * nrm
-        if self.movers is not None:
-            self._avoid_movers(t0, want)
+        waits = self._avoid_movers(t0, want, pref) if self.movers is not None else None
         # soft walls
         if s.bounds is not None:
             b0 = np.array(s.bounds[:2])
             b1 = np.array(s.bounds[2:])
             want += np.maximum(0.0, s.wall_distance - (p - b0)) * 2.0
             want -= np.maximum(0.0, s.wall_distance - (b1 - p)) * 2.0
+        if waits is not None:                      # waiting for a mover to pass: no way on
+            idx, f = waits
+            u = pref[idx] / np.maximum(np.hypot(pref[idx, 0], pref[idx, 1]), 1e-9)[:, None]
+            on = (want[idx] * u).sum(axis=1)
+            cap = f * np.hypot(pref[idx, 0], pref[idx, 1])
+            want[idx] -= np.maximum(on - cap, 0.0)[:, None] * u
         top = np.maximum(self.desired_speed * 1.25, 0.3)
         norm = np.hypot(want[:, 0], want[:, 1])
         return want * np.minimum(1.0, top / np.maximum(norm, 1e-9))[:, None]
 
-    def _near_movers(self, t: float, margin: float) -> np.ndarray:
+    def _near_movers(self, t: float, margin: float, horizon: float = 0.0) -> np.ndarray:
         """Indices of the agents that may be within ``margin`` metres of a mover at
-        time ``t`` (from its centre and its reach)."""
+        time ``t`` (from its centre and its reach), or meet one within ``horizon``
+        seconds (each closing at its speed and the mover at its top speed)."""
         st = self.movers.at(t)
         d = np.hypot(self.position[:, None, 0] - st.position[None, :, 0],
                      self.position[:, None, 1] - st.position[None, :, 1])
-        return np.flatnonzero((d - self.movers.reach[None] - self.radius[:, None] < margin).any(axis=1))
+        own = np.hypot(self.velocity[:, 0], self.velocity[:, 1])[:, None]
+        reach = margin + horizon * (self.movers.speed[None] + own)
+        return np.flatnonzero((d - self.movers.reach[None] - self.radius[:, None] < reach).any(axis=1))
 
-    def _avoid_movers(self, t: float, want: np.ndarray) -> None:
+    def _avoid_movers(self, t: float, want: np.ndarray, pref: np.ndarray):
         """Add to ``want`` (N, 2) the steering away from the movers at time ``t``: a push
         aside from each one's path, growing as the predicted collision nears (the
         agents' own rule, but all of it the agent's to make), and the personal space
-        kept from its surface."""
+        kept from its surface. Returns who waits for a mover to pass (indices, and the
+        share (0-1) of its way ``pref`` (N, 2) each may still walk on), or None."""
         s = self.settings
-        close = self._near_movers(t, s.sensing_radius)
+        horizon = s.time_horizon
+        close = self._near_movers(t, s.sensing_radius, horizon)
         if not len(close):
-            return
+            return None
         p, v, r = self.position[close], self.velocity[close], self.radius[close]
         if s.mover_strength > 0:
-            tau, side = self.movers.aside(t, p, v, r, s.time_horizon, s.mover_step)
+            tau, side = self.movers.aside(t, p, v, r, horizon, s.mover_step)
             hit = np.isfinite(tau)
             if hit.any():
-                th = np.where(hit, tau, s.time_horizon)
-                mag = np.where(hit, (s.time_horizon - th) / (s.time_horizon * np.maximum(th, 0.2)), 0.0)
+                th = np.where(hit, tau, horizon)
+                mag = np.where(hit, (horizon - th) / (horizon * np.maximum(th, 0.2)), 0.0)
                 want[close] += s.avoid_strength * s.mover_strength * (mag[..., None] * side).sum(axis=1)
         sd, nrm = self.movers.obstacles(t).signed_distance(p)
         pen = np.maximum(r + s.personal_space - sd, 0.0)
         want[close] += s.separation_strength * pen[:, None] * nrm
+        if not (s.mover_wait > 0 and s.mover_strength > 0):
+            return None
+        # Waiting at the kerb: walking on its way would meet a mover, standing would
+        # not (it passes in front, or drives away ahead): slow down to let it pass.
+        reach = r + s.personal_space
+        walk, _ = self.movers.time_to_collision(t, p, pref[close], reach, horizon, s.mover_step)
+        stand, _ = self.movers.time_to_collision(t, p, np.zeros_like(p), reach, horizon, s.mover_step)
+        wait = np.isfinite(walk) & np.isinf(stand)
+        if not wait.any():
+            return None
+        soon = np.where(wait, walk, np.inf).min(axis=1)
+        lead = min(0.5, 0.5 * s.mover_wait)
+        f = np.clip((soon - lead) / (s.mover_wait - lead), 0.0, 1.0)
+        keep = f < 1.0
+        return close[keep], f[keep]
 
     def mover_depth(self) -> np.ndarray:
         """(N,) metres each body reaches into a mover now (0 outside all of them)."""
@@ -756,6 +791,39 @@ class Crowd:
             k = idx[inside]
             self.position[k] += (self.radius[k] - sd[inside])[:, None] * nrm[inside]
             self._clamp()
+            if self.settings.bounds is not None:
+                self._slide_out(obstacles, k)
+
+    #: metres between the places tried along a bound for a body pressed into an
+    #: obstacle against it, and as far as they go each way
+    SLIDE_STEP, SLIDE_REACH = 0.05, 6.0
+
+    def _slide_out(self, obstacles, k: np.ndarray) -> None:
+        """Bodies ``k`` that the bounds keep inside an obstacle (a mover driving out of
+        the walkable ground presses them against its edge): moved along the bound to
+        the nearest place clear of it, tried every :attr:`SLIDE_STEP` metres."""
+        sd, _ = obstacles.signed_distance(self.position[k])
+        stuck = k[sd < self.radius[k] - 1e-9]
+        if not len(stuck):
+            return
+        b = self.settings.bounds
+        p, r = self.position[stuck], self.radius[stuck]
+        on_x = (p[:, 0] <= b[0] + r + 1e-9) | (p[:, 0] >= b[2] - r - 1e-9)     # at a left or right bound
+        tangent = np.where(on_x[:, None], [0.0, 1.0], [1.0, 0.0])
+        steps = np.arange(self.SLIDE_STEP, self.SLIDE_REACH + 1e-9, self.SLIDE_STEP)
+        offsets = np.concatenate([steps, -steps])                             # (S,) nearest first by |s|
+        order = np.argsort(np.abs(offsets), kind="stable")
+        offsets = offsets[order]
+        cand = p[:, None, :] + offsets[None, :, None] * tangent[:, None, :]    # (K, S, 2)
+        lo = np.array(b[:2])[None, None] + r[:, None, None]
+        hi = np.array(b[2:])[None, None] - r[:, None, None]
+        cand = np.clip(cand, lo, hi)
+        d, _ = obstacles.signed_distance(cand.reshape(-1, 2))
+        free = d.reshape(len(stuck), -1) >= r[:, None]
+        found = free.any(axis=1)
+        first = np.argmax(free, axis=1)
+        rows = np.flatnonzero(found)
+        self.position[stuck[rows]] = cand[rows, first[rows]]
 
     def _clamp(self) -> None:
         b = self.settings.bounds

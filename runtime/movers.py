@@ -21,7 +21,9 @@ vehicle does:
 
 The crowd (:class:`runtime.crowd.Crowd`, ``movers=``) treats them as Unity's
 NavMeshObstacle without carving or a Recast agent of infinite weight: agents predict
-the time to collision with each mover near them and step aside from its path, keep
+the time to collision with each mover near them, following its way as it turns and
+stops (:meth:`Movers.time_to_collision` with a ``step``), step aside from its path, or
+wait for it to pass where walking on would meet it and standing would not; they keep
 their personal space from it, and the overlap projection moves any body still inside
 one back onto its surface (a mover is never pushed). The flow fields do not know
 them: a mover crosses the ways, it does not block them.
@@ -214,6 +216,10 @@ class Movers:
         self._circle = circle
         self._last = None
         self._last_obstacles = None
+        self._last_pieces = None
+        #: "numba": the time to collision by a compiled kernel (the default); "numpy":
+        #: the reference it is tested against. The same result.
+        self.backend = "numba"
         # Each route: the path with its corners rounded, as segments (closing the loop
         # where it loops), their lengths and the arc length at each segment's start,
         # padded to one (M, S) table; and its legs from stop to stop, padded to (M, K).
@@ -410,9 +416,8 @@ class Movers:
         """:meth:`time_to_collision`'s (tau, separation at impact), with the offsets
         (N, M, 2) mover -> agent now and the relative velocities (N, M, 2) in the piece
         of the collision (the first piece's where there is none)."""
-        p = np.asarray(points, np.float64)
-        v = np.asarray(velocity, np.float64)
-        r = np.asarray(radius, np.float64)[:, None, None]
+        p = np.asarray(points, np.float64).reshape(-1, 2)
+        v = np.asarray(velocity, np.float64).reshape(-1, 2)
         pieces = max(1, math.ceil(horizon / step - 1e-9)) if step > 0 else 1
         t0 = np.arange(pieces) * (horizon / pieces)                          # (K,) piece starts
         span = horizon / pieces
@@ -420,7 +425,22 @@ class Movers:
             st = self.at(t)
             mpos, mhead, mvel = st.position[None], st.heading[None], st.velocity[None]
         else:
-            mpos, mhead, mvel = self.place_many(t + t0)
+            mpos, mhead, mvel = self._pieces(t, t0)
+        if self.backend == "numba":
+            from . import _fast
+
+            n, m = len(p), self.count
+            tau, sep, x0, w = np.empty((n, m)), np.empty((n, m, 2)), np.empty((n, m, 2)), np.empty((n, m, 2))
+            c = np.ascontiguousarray
+            _fast.crowd_kernels().mover_collisions(
+                c(p[:, 0]), c(p[:, 1]), c(v[:, 0]), c(v[:, 1]), c(np.asarray(radius, np.float64).reshape(n)),
+                t0, span, float(horizon), pieces > 1, c(mpos[..., 0]), c(mpos[..., 1]), c(mhead),
+                c(mvel[..., 0]), c(mvel[..., 1]), self._circle, c(self.sizes[:, 0]), c(self.sizes[:, 1]),
+                tau, sep, x0, w)
+            return tau, sep, x0, w
+        if self.backend != "numpy":
+            raise NavigationError(f"movers backend {self.backend!r}: expected 'numba' or 'numpy'")
+        r = np.asarray(radius, np.float64)[:, None, None]
         # (N, K, M, 2): mover -> agent at each piece's start, and the relative velocity
         x = p[:, None, None, :] + v[:, None, None, :] * t0[None, :, None, None] - mpos[None]
         w = v[:, None, None, :] - mvel[None]
@@ -436,7 +456,9 @@ class Movers:
             disc = bb * bb - a * cc
             ok = (a > 1e-9) & (disc > 0) & (cc > 0)
             root = np.where(ok, (-bb - np.sqrt(np.where(ok, disc, 0.0))) / np.where(ok, a, 1.0), np.inf)
-            root = np.where((cc <= 0) & (bb < 0) & first, 0.0, root)      # touching and closing: now
+            # touching and closing now; touching at a later piece's start (the pieces'
+            # straight lines passed over the moment of contact): then
+            root = np.where((cc <= 1e-6 * rr) & ((bb < 0) | ~first), 0.0, root)
             local[:, :, c] = np.where(root >= 0, root, np.inf)
         b = ~c
         if np.any(b):
@@ -445,7 +467,8 @@ class Movers:
             ux, uz = _yaw_rotate(-h, w[:, :, b, 0], w[:, :, b, 1])
             ex = 0.5 * self.sizes[None, None, b, 0] + r
             ez = 0.5 * self.sizes[None, None, b, 1] + r
-            inside = (np.abs(lx) < ex) & (np.abs(lz) < ez)
+            # on the surface counts as touching (the overlap projection leaves bodies there)
+            inside = (np.abs(lx) < ex + 1e-6) & (np.abs(lz) < ez + 1e-6)
             t_near = np.full(lx.shape, -np.inf)
             t_far = np.full(lx.shape, np.inf)
             for q, u, e in ((lx, ux, ex), (lz, uz, ez)):            # slabs of the grown box
@@ -458,7 +481,7 @@ class Movers:
                 t_near, t_far = np.maximum(t_near, lo), np.minimum(t_far, hi)
             hit = (t_near <= t_far) & (t_near > 0) & ~inside
             closing = (lx * ux + lz * uz) < 0
-            local[:, :, b] = np.where(hit, t_near, np.where(inside & closing & first, 0.0, np.inf))
+            local[:, :, b] = np.where(hit, t_near, np.where(inside & (closing | ~first), 0.0, np.inf))
         if pieces > 1:                                   # a piece answers for its own span only
             local = np.where(local <= span, local, np.inf)
         when = t0[None, :, None] + local                                     # (N, K, M)
@@ -468,9 +491,21 @@ class Movers:
         tau = np.where(tau < horizon, tau, np.inf)
         xk, wk = x[n_idx, k, m_idx], w[n_idx, k, m_idx]
         lk = local[n_idx, k, m_idx]
-        sep = xk + wk * np.where(np.isfinite(tau), lk, 0.0)[..., None]
-        wk = np.where(np.isfinite(tau)[..., None], wk, w[:, 0])
+        hit = np.isfinite(tau)[..., None]
+        sep = np.where(hit, xk + wk * np.where(hit[..., 0], lk, 0.0)[..., None], x[:, 0])
+        wk = np.where(hit, wk, w[:, 0])
         return tau, sep, x[:, 0], wk
+
+    def _pieces(self, t: float, t0: np.ndarray):
+        """:meth:`place_many` at ``t + t0``, the last asked kept (a frame asks for the
+        same pieces for each of its predictions)."""
+        key = (float(t), t0.tobytes())
+        cached = self._last_pieces
+        if cached is not None and cached[0] == key:
+            return cached[1]
+        out = self.place_many(t + t0)
+        self._last_pieces = (key, out)
+        return out
 
 
 def parse_movers(items, source: str) -> Movers | None:

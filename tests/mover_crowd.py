@@ -1,5 +1,5 @@
-"""A crowd among carts and a robot, shared by tests/test_movers.py and
-benchmarks/bench_navigation.py (which measures it over more seeds)."""
+"""Crowds among movers, shared by tests/test_movers.py and
+benchmarks/bench_navigation.py (which measures them over more seeds)."""
 
 from __future__ import annotations
 
@@ -12,18 +12,32 @@ from runtime.movers import Movers
 SQUARE = [[-10, -9], [10, -9], [10, 9], [-10, 9]]
 
 
-def simulate_among_movers(clips, seconds=30.0, dt=1 / 30, seed=0, **steering):
-    """~200 agents with random goals in a 24 m square, two carts (1.4 x 2.6 m, 1.8 m/s)
-    round a 20 x 18 m loop and a robot (0.45 m) back and forth across it, the crowd
-    steered with :class:`runtime.crowd.SteeringSettings` as given. Returns the
-    metres of push the movers made (bodies' depth in a mover after each step, before
-    the projection), the agents pushed more than 5 cm in a step, the deepest any body
-    was left after the projection and the worst overlap between bodies."""
+def carts_and_robot() -> Movers:
+    """Two carts (1.4 x 2.6 m, 1.8 m/s) round a 20 x 18 m loop and a robot (0.45 m,
+    0.7 m/s) back and forth across it."""
+    return Movers(["box", "box", "circle"], [[1.4, 2.6], [1.4, 2.6], [0.45, 0.0]],
+                  [SQUARE, SQUARE, [[-11, 2], [11, 2]]], [1.8, 1.8, 0.7], loop=[True, True, False],
+                  start=[0.0, 38.0, 0.0])
+
+
+def tram() -> Movers:
+    """A tram (2.4 x 16 m, 4 m/s, 1 m/s^2) along z = 0 from x = -36 to 36 and back,
+    4 s at each end, crossing the square every 26 s."""
+    return Movers(["box"], [[2.4, 16.0]], [[[-36, 0], [36, 0]]], [4.0], loop=False, accel=1.0, start=20.0,
+                  stops=[[(0, 4.0), (1, 4.0)]])
+
+
+def simulate_among_movers(clips, seconds=30.0, dt=1 / 30, seed=0, movers=carts_and_robot, count=220,
+                          **steering):
+    """About ``count`` agents with random goals in a 24 m square among ``movers()``,
+    the crowd steered with :class:`runtime.crowd.SteeringSettings` as given. Returns
+    the metres of push the movers made (bodies' depth in a mover after each step,
+    before the projection), the agents pushed more than 5 cm in a step, the deepest
+    any body was left after the projection, the worst overlap between bodies, the
+    number of agents and the goals they reached."""
     rng = np.random.default_rng(seed)
-    mv = Movers(["box", "box", "circle"], [[1.4, 2.6], [1.4, 2.6], [0.45, 0.0]],
-                [SQUARE, SQUARE, [[-11, 2], [11, 2]]], [1.8, 1.8, 0.7], loop=[True, True, False],
-                start=[0.0, 38.0, 0.0])
-    pos = rng.uniform(-11, 11, (220, 2))
+    mv = movers()
+    pos = rng.uniform(-11, 11, (count, 2))
     pos = pos[mv.obstacles(0.0).signed_distance(pos)[0] > 0.6]
     n = len(pos)
     crowd = Crowd(pos, 0.25, rng.uniform(1.0, 1.4, n), seed=seed, movers=mv,
@@ -40,4 +54,4 @@ def simulate_among_movers(clips, seconds=30.0, dt=1 / 30, seed=0, **steering):
         deepest = max(deepest, float(crowd.mover_depth().max()))
         o = crowd.overlaps()
         worst = max(worst, float(o.max()) if len(o) else 0.0)
-    return pushed, len(hit), deepest, worst, n
+    return pushed, len(hit), deepest, worst, n, int(crowd.goals_reached.sum())

@@ -161,3 +161,30 @@ def test_obstacle_distances_match_the_reference():
     _close(da, db, "signed distance")
     _close(na, nb, "normals")
     assert (da < 0).sum() > 100
+
+
+def test_mover_collisions_match_the_reference():
+    from mover_crowd import carts_and_robot, tram
+
+    rng = np.random.default_rng(0)
+    hits = touching = 0
+    for make in (carts_and_robot, tram):
+        mv = make()
+        for t in (0.0, 3.3, 17.2, 40.0):
+            p = rng.uniform(-14, 14, (3000, 2))
+            v = rng.normal(0.0, 1.2, (3000, 2))
+            r = rng.uniform(0.2, 0.35, 3000)
+            # a hundred bodies on a mover's surface, as the overlap projection leaves them
+            sd, nrm = mv.obstacles(t).signed_distance(p[:100])
+            p[:100] += (r[:100] - sd)[:, None] * nrm
+            for step in (0.0, 0.25, 0.1):
+                mv.backend = "numpy"
+                want = mv._collisions(t, p, v, r, 2.5, step)
+                mv.backend = "numba"
+                got = mv._collisions(t, p, v, r, 2.5, step)
+                for name, a, b in zip(("tau", "separation", "offset", "relative velocity"), got, want):
+                    assert np.array_equal(np.isinf(a), np.isinf(b)), name
+                    _close(np.where(np.isinf(a), 0.0, a), np.where(np.isinf(b), 0.0, b), name)
+                hits += int(np.isfinite(want[0]).sum())
+                touching += int((want[0] == 0).sum())
+    assert hits > 1000 and touching > 100                  # both kinds of answer were compared

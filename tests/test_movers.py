@@ -9,11 +9,11 @@ import json
 
 import numpy as np
 import pytest
-from mover_crowd import SQUARE, simulate_among_movers
+from mover_crowd import SQUARE, simulate_among_movers, tram
 
 from motions.defaults import default_clips
 from runtime.animation import LocomotionClips
-from runtime.crowd import CrowdError, SteeringSettings
+from runtime.crowd import Crowd, CrowdError, SteeringSettings
 from runtime.movers import Movers, parse_movers
 from runtime.navigation import NavigationError, parse_scene
 
@@ -192,6 +192,35 @@ def test_a_crowd_steps_aside_from_carts_and_is_never_left_inside_one(clips):
     assert ours[1] <= 0.3 * base[1]
     assert base[2] <= 1e-6 and ours[2] <= 1e-6
     assert ours[3] <= 0.10
+
+
+def test_people_wait_at_the_kerb_for_a_tram_to_pass(clips):
+    # ~150 agents with random goals in a 24 m square that a 16 m tram crosses at 4 m/s
+    # twice in 40 s: waiting when walking on would meet it and standing would not
+    # (SteeringSettings.mover_wait, the default) against stepping aside only
+    aside = simulate_among_movers(clips, seconds=40.0, movers=tram, count=150, mover_wait=0.0)
+    ours = simulate_among_movers(clips, seconds=40.0, movers=tram, count=150)
+    print(f"\n{ours[4]} agents, 40 s across a tram's line: it pushed bodies {ours[0]:.1f} m ({ours[1]} agents "
+          f"more than 5 cm in a step, {ours[5]} goals reached); stepping aside only: {aside[0]:.1f} m "
+          f"({aside[1]} agents, {aside[5]} goals)")
+    assert ours[0] <= 0.35 * aside[0]
+    assert ours[1] <= aside[1]
+    assert ours[5] >= 0.9 * aside[5]                  # waiting costs little of the walking
+    # nobody left in the tram, not even where it drives out of the square past its edge
+    assert ours[2] <= 1e-6 and aside[2] <= 1e-6
+
+
+def test_a_mover_driving_out_of_the_ground_slides_a_body_along_its_edge():
+    # a body against the square's right edge (x = 12), a 2.4 m box driving out through it
+    mv = Movers(["box"], [[2.4, 6.0]], [[[6, 0.4], [40, 0.4]]], [4.0], loop=False, accel=np.inf)
+    crowd = Crowd([[11.75, 0.0]], 0.25, 0.0, movers=mv, settings=SteeringSettings(bounds=(-12, -12, 12, 12)))
+    for _ in range(60):
+        crowd.desired_velocity(1 / 30)
+        crowd.resolve_overlaps()
+        assert crowd.mover_depth()[0] <= 1e-9
+    # out of its way: beside it, on the edge (the box's side at 0.4 - 1.2 - 0.25)
+    assert crowd.position[0, 0] == pytest.approx(11.75)
+    assert crowd.position[0, 1] == pytest.approx(0.4 - 1.2 - 0.25, abs=0.05)
 
 
 def test_a_recorded_crowd_shows_its_carts_where_they_are(tmp_path, monkeypatch):
