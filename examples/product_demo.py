@@ -8,7 +8,8 @@ picture of where the body changed since the visit before, and then a crowd of ev
 captured walks, runs and jumps, looking at a moving target: recorded headless to an MP4,
 and shown in a window as well when a display exists; then, shorter, the same crowd
 crossing a plaza of walls and columns (``examples/plaza.json``) by its gaps, and a square
-where two service carts and a robot drive through the crowd (``examples/carts.json``).
+where two service carts and a robot drive through the crowd (``examples/carts.json``), and
+across a street where a tram stops and people wait for it to pass (``examples/tram.json``).
 
 Every step is an ``avatar`` command, printed before it runs, so this is also a worked
 example of the command line. Needs no sensor and no ../shared data.
@@ -104,6 +105,9 @@ def main() -> int:
     run("crowd", "--library", library, "--count", min(args.count, 120), "--captures", "all",
         "--scene", Path(__file__).with_name("carts.json"), "--record", out / "crowd-carts.mp4",
         "--frames", 90, "--size", "960x540")
+    run("crowd", "--library", library, "--count", min(args.count, 120), "--captures", "all",
+        "--scene", Path(__file__).with_name("tram.json"), "--record", out / "crowd-tram.mp4",
+        "--frames", 120, "--size", "960x540")
     t_crowd = time.perf_counter() - t1
     if has_display() and not args.no_window:
         run("crowd", "--library", library, "--count", args.count, "--captures", "all", "--window",
@@ -117,7 +121,7 @@ def main() -> int:
         print(f"timeline:   {out / f'timeline-{person}.html'} (plot {out / f'timeline-{person}.png'}, "
               f"change {out / f'change-{person}.png'})")
     print(f"crowd:      {out / 'crowd.mp4'}, among obstacles {out / 'crowd-plaza.mp4'}, among carts "
-          f"{out / 'crowd-carts.mp4'}")
+          f"{out / 'crowd-carts.mp4'}, across a tram line {out / 'crowd-tram.mp4'}")
     if not has_display():
         print("window:     no display here; run 'avatar crowd --library "
               f"{library} --window' on a machine with one")

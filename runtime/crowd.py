@@ -802,11 +802,15 @@ class Crowd:
         """Bodies ``k`` that the bounds keep inside an obstacle (a mover driving out of
         the walkable ground presses them against its edge): moved along the bound to
         the nearest place clear of it, tried every :attr:`SLIDE_STEP` metres."""
+        b = self.settings.bounds
+        q, rk = self.position[k], self.radius[k][:, None]
+        k = k[((q <= np.array(b[:2]) + rk + 1e-9) | (q >= np.array(b[2:]) - rk - 1e-9)).any(axis=1)]
+        if not len(k):                                     # none at a bound
+            return
         sd, _ = obstacles.signed_distance(self.position[k])
         stuck = k[sd < self.radius[k] - 1e-9]
         if not len(stuck):
             return
-        b = self.settings.bounds
         p, r = self.position[stuck], self.radius[stuck]
         on_x = (p[:, 0] <= b[0] + r + 1e-9) | (p[:, 0] >= b[2] - r - 1e-9)     # at a left or right bound
         tangent = np.where(on_x[:, None], [0.0, 1.0], [1.0, 0.0])

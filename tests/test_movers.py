@@ -6,6 +6,7 @@ ever left inside one, and a recorded crowd shows them where they are."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -178,6 +179,12 @@ def test_scene_files_with_movers_read_back_and_name_their_errors():
             parse_scene({"movers": movers}, "scene file carts.json")
         assert f"scene file carts.json: {message}" in str(info.value)
     assert parse_movers([], "x") is None
+    # the example street: the tram stands 8 s at its platform (x = -5) inside the square
+    from runtime.navigation import read_scene
+
+    street = read_scene(Path(__file__).resolve().parents[1] / "examples" / "tram.json").movers
+    x = np.array([street.at(t).position[0, 0] for t in np.arange(0, street.period[0], 0.1)])
+    assert np.isclose(x, -5.0).sum() * 0.1 == pytest.approx(2 * 8.0, abs=0.25)     # once each way
     with pytest.raises(CrowdError):
         SteeringSettings(mover_strength=-1.0)
 
