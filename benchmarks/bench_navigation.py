@@ -32,7 +32,10 @@
    by the overlap projection: metres of push and agents pushed more than 5 cm. Then
    ~150 agents for 40 s across a tram's line: waiting for it to pass
    (``SteeringSettings.mover_wait``, the default 3 s) against stepping aside only,
-   with the goals reached.
+   with the goals reached. Last, ~100 agents between waypoints either side of a tram
+   that stands across their way 8 s (60 s walking) and 60 s (40 s walking), the
+   replanning counting the movers' next 20 s (``SteeringSettings.mover_plan``, the
+   default) against not at all: waypoints reached, agents that reached none, push.
 """
 
 from __future__ import annotations
@@ -230,7 +233,7 @@ def movers_cost(path: Path, count: int = 150, frames: int = 300) -> None:
 def foresight(clips, seeds: int) -> None:
     """Section 5 (module doc)."""
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-    from mover_crowd import simulate_among_movers, tram
+    from mover_crowd import simulate_among_movers, tram, walk_past_a_tram
 
     runs = {"projection only": {"mover_strength": 0.0}, "straight on (0 s)": {"mover_step": 0.0},
             "foreseen, 0.1 s": {"mover_step": 0.1}, "foreseen, 0.25 s": {}}
@@ -245,6 +248,15 @@ def foresight(clips, seeds: int) -> None:
         r = np.array([simulate_among_movers(clips, 40.0, seed=s, movers=tram, count=150, **steering)
                       for s in range(1, seeds + 1)])
         _push_line(name, r)
+    for wait, seconds in ((8.0, 60.0), (60.0, 40.0)):
+        print(f"  ~100 agents past a tram standing {wait:g} s across their way, {seconds:g} s, "
+              f"seeds 1-{seeds}: waypoints reached, agents that reached none, push")
+        for name, steering in (("plans count it", {}), ("plans blind to it", {"mover_plan": 0.0})):
+            r = np.array([walk_past_a_tram(clips, wait, seconds, seed=s, **steering)
+                          for s in range(1, seeds + 1)])
+            each = " ".join(str(int(x)) for x in r[:, 0])
+            print(f"  {name:18s}: {int(r[:, 0].sum()):5d} waypoints ({each}), "
+                  f"{int(r[:, 1].sum())} agents none, {r[:, 2].sum():.1f} m of push")
 
 
 def _push_line(name: str, r: np.ndarray) -> None:

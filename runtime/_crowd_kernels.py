@@ -594,3 +594,44 @@ def mover_collisions(px, pz, vx, vz, radius, t0, span, horizon, cut, mpx, mpz, m
             out_sep[a, b, 0], out_sep[a, b, 1] = sx, sz
             out_x[a, b, 0], out_x[a, b, 1] = px[a] - mpx[0, b], pz[a] - mpz[0, b]
             out_w[a, b, 0], out_w[a, b, 1] = (hx, hz) if tau < np.inf else (w0x, w0z)
+
+
+@njit(**opts)
+def mover_busy_grid(px, pz, head, circle, size_x, size_z, margin, x0, z0, cell, nz, nx, out_count, out_first):
+    """:meth:`runtime.movers.Movers.busy` for the centres of a grid (``x0 + i cell``,
+    ``z0 + j cell``; (nz, nx) row-major): for K sampled times, the movers' positions
+    and headings (K, M); each mover visits only the cells round it. Writes the
+    samples (nz * nx,) in which any mover covers each cell and the lowest mover index
+    that ever does (M: none)."""
+    kk, m = px.shape
+    stamp = np.full(nz * nx, -1, np.int64)
+    for k in range(kk):
+        for b in range(m):
+            if circle[b]:
+                ex = size_x[b] + margin
+                ez = ex
+            else:
+                ex = 0.5 * size_x[b] + margin
+                ez = 0.5 * size_z[b] + margin
+            reach = math.sqrt(ex * ex + ez * ez)
+            i0 = max(0, int(math.ceil((px[k, b] - reach - x0) / cell)))
+            i1 = min(nx - 1, int(math.floor((px[k, b] + reach - x0) / cell)))
+            j0 = max(0, int(math.ceil((pz[k, b] - reach - z0) / cell)))
+            j1 = min(nz - 1, int(math.floor((pz[k, b] + reach - z0) / cell)))
+            c, s = math.cos(-head[k, b]), math.sin(-head[k, b])
+            for j in range(j0, j1 + 1):
+                for i in range(i0, i1 + 1):
+                    x = x0 + cell * i - px[k, b]
+                    z = z0 + cell * j - pz[k, b]
+                    lx, lz = c * x + s * z, -s * x + c * z
+                    if circle[b]:
+                        inside = lx * lx + lz * lz < ex * ex
+                    else:
+                        inside = abs(lx) < ex and abs(lz) < ez
+                    if inside:
+                        q = j * nx + i
+                        if stamp[q] != k:
+                            stamp[q] = k
+                            out_count[q] += 1
+                        if b < out_first[q]:
+                            out_first[q] = b

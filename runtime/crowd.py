@@ -92,6 +92,13 @@ class SteeringSettings:
         standing would not (it is about to pass in front, or drives on ahead) slows,
         and stands within the last 0.5 s, waiting for it to pass, as people wait at the
         kerb for a tram; 0: steps aside only.
+    mover_plan: seconds: with navigation, the replanning counts the movers' next
+        seconds: a cell costs the time a mover will be there in them, over its width,
+        on top of the walk. 100 agents between waypoints either side of a tram
+        standing 60 s across their way, 40 s, eight seeds: 1,467 waypoints reached and
+        2 agents none, against 745 and 199 with plans blind to it; standing 8 s, 60 s:
+        2,551 against 2,048 (benchmarks/bench_navigation.py section 5). 0: the plans
+        do not know them.
     mover_step: seconds: agents foresee a mover's way as it is (it turns, slows,
         stops: :meth:`runtime.movers.Movers.time_to_collision`), piece by piece of this
         length over ``time_horizon``; 0: straight on at its velocity now.
@@ -119,6 +126,7 @@ class SteeringSettings:
     mover_strength: float = 2.0
     mover_step: float = 0.25
     mover_wait: float = 3.0
+    mover_plan: float = 20.0
 
     def __post_init__(self):
         if self.bounds is not None:
@@ -135,6 +143,8 @@ class SteeringSettings:
             raise CrowdError(f"headway_time {self.headway_time}: expected seconds >= 0")
         if not self.mover_strength >= 0:
             raise CrowdError(f"mover_strength {self.mover_strength}: expected >= 0")
+        if not self.mover_plan >= 0:
+            raise CrowdError(f"mover_plan {self.mover_plan}: expected seconds >= 0")
         if not self.mover_wait >= 0:
             raise CrowdError(f"mover_wait {self.mover_wait}: expected seconds >= 0")
         if not self.mover_step >= 0:
@@ -630,12 +640,26 @@ class Crowd:
         # waypoints due wait for the next), and the waypoints reuse its step costs.
         if self._measured_ago >= 0.25 * interval:
             self._measured_ago = 0.0
-            self.navigation.replan(self.position, self.mean_velocity, [], free_speed=speed, refresh=True)
+            self.navigation.replan(self.position, self.mean_velocity, [], free_speed=speed, refresh=True,
+                                   delay=self._movers_on_grid())
             return
         self._replan_clock -= due * interval / k
         ks = (self._replan_next + np.arange(min(due, k))) % k
         self._replan_next = int(ks[-1] + 1) % k
         self.navigation.replan(self.position, self.mean_velocity, ks, free_speed=speed, refresh=False)
+
+    def _movers_on_grid(self):
+        """(nz, nx) seconds a metre the movers add to walking through each cell of the
+        navigation grid now: the seconds of the next ``mover_plan`` that a mover will
+        be there (its schedule is known: a standing tram, its way ahead as it leaves),
+        over its width with the grid's clearance either side; None without movers."""
+        horizon = self.settings.mover_plan
+        if self.movers is None or not horizon > 0:
+            return None
+        nav = self.navigation
+        seconds, width = self.movers.busy_grid(self.time, nav.bounds[:2], nav.cell, nav.shape, nav.clearance,
+                                               horizon)
+        return np.where(width > 0, seconds / np.maximum(width, 1e-9), 0.0)
 
     def _way_to_goals(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
         """Distance (N,) left to each agent's goal and the unit direction (N, 2) to walk

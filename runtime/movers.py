@@ -383,6 +383,64 @@ class Movers:
                                  st.heading[b], self.height[b]])
         return Obstacles(circles, boxes)
 
+    @property
+    def width(self) -> np.ndarray:
+        """(M,) metres across a mover at its narrowest (a circle's diameter)."""
+        return np.where(self._circle, 2.0 * self.sizes[:, 0], self.sizes.min(axis=1))
+
+    def covers(self, times, points, margin: float = 0.0) -> np.ndarray:
+        """(K, M, P) whether each mover lies within about ``margin`` metres of each of
+        ``points`` (P, 2) at each of ``times`` (K,) (a box's corners square)."""
+        pos, head, _ = self.place_many(times)
+        p = np.asarray(points, np.float64).reshape(1, 1, -1, 2)
+        x = p - pos[:, :, None, :]                                             # (K, M, P, 2)
+        lx, lz = _yaw_rotate(-head[..., None], x[..., 0], x[..., 1])
+        circle = self._circle[None, :, None]
+        ex = np.where(self._circle, self.sizes[:, 0], 0.5 * self.sizes[:, 0])[None, :, None] + margin
+        ez = 0.5 * self.sizes[:, 1][None, :, None] + margin
+        in_circle = lx * lx + lz * lz < ex * ex
+        in_box = (np.abs(lx) < ex) & (np.abs(lz) < ez)
+        return np.where(circle, in_circle, in_box)
+
+    def busy(self, t: float, points, margin: float = 0.0, horizon: float = 20.0,
+             step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+        """For ``points`` (P, 2): the seconds (P,) of the next ``horizon`` from time
+        ``t`` that a mover lies within ``margin`` of each (sampled every ``step`` s: a
+        standing tram's footprint, its way ahead as it leaves, a cart's path as it
+        comes), and the width (P,) metres of the first mover found there, grown by
+        ``margin`` either side (0: none)."""
+        times = t + np.arange(0.0, horizon, step)
+        cov = self.covers(times, points, margin)                              # (K, M, P)
+        seconds = cov.any(axis=1).sum(axis=0) * step
+        ever = cov.any(axis=0)                                                # (M, P)
+        width = np.where(ever.any(axis=0), self.width[np.argmax(ever, axis=0)] + 2 * margin, 0.0)
+        return seconds, width
+
+    def busy_grid(self, t: float, origin, cell: float, shape, margin: float = 0.0, horizon: float = 20.0,
+                  step: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`busy` for the centres of a grid (``origin`` + ``cell`` x (i, j), shape
+        (nz, nx)): seconds and widths (nz, nx). Compiled, each mover visiting only the
+        cells round it (``backend`` "numba"), or :meth:`busy` on every centre ("numpy")."""
+        nz, nx = (int(x) for x in shape)
+        x0, z0 = (float(x) for x in origin)
+        times = t + np.arange(0.0, horizon, step)
+        if self.backend == "numpy":
+            gx, gz = x0 + cell * np.arange(nx), z0 + cell * np.arange(nz)
+            centres = np.stack(np.meshgrid(gx, gz), -1).reshape(-1, 2)
+            seconds, width = self.busy(t, centres, margin, horizon, step)
+            return seconds.reshape(nz, nx), width.reshape(nz, nx)
+        from . import _fast
+
+        pos, head, _ = self.place_many(times)
+        count = np.zeros(nz * nx, np.int64)
+        first = np.full(nz * nx, self.count, np.int64)
+        c = np.ascontiguousarray
+        _fast.crowd_kernels().mover_busy_grid(c(pos[..., 0]), c(pos[..., 1]), c(head), self._circle,
+                                              c(self.sizes[:, 0]), c(self.sizes[:, 1]), float(margin), x0, z0,
+                                              float(cell), nz, nx, count, first)
+        width = np.where(first < self.count, np.append(self.width, 0.0)[first] + 2 * margin, 0.0)
+        return (count * step).reshape(nz, nx), width.reshape(nz, nx)
+
     def time_to_collision(self, t: float, points, velocity, radius, horizon: float, step: float = 0.0):
         """For agents at ``points`` (N, 2) walking at ``velocity`` (N, 2) with body
         ``radius`` (N,): the time (N, M) seconds until each would touch each mover if

@@ -283,6 +283,8 @@ class Navigation:
         gx = b[0] + cell * np.arange(nx)
         gz = b[1] + cell * np.arange(nz)
         centres = np.stack(np.meshgrid(gx, gz), -1).reshape(-1, 2)       # row-major (z, x)
+        #: (nz * nx, 2) the cells' centres, row-major (z, x)
+        self.centres = centres
         sd, _ = obstacles.signed_distance(centres)
         self.clearance_field = sd.reshape(nz, nx)          # signed distance at each cell centre
         free = (sd > clearance).reshape(nz, nx)
@@ -413,7 +415,8 @@ class Navigation:
         return density, flow
 
     def replan(self, positions, velocities, waypoints=None, free_speed: float = 1.3,
-               density_range=(0.3, 1.5), slowest: float = 0.1, refresh: bool = True) -> None:
+               density_range=(0.3, 1.5), slowest: float = 0.1, refresh: bool = True,
+               delay=None) -> None:
         """Recompute the walking directions to ``waypoints`` (indices; None: all) for a
         crowd at ``positions`` (N, 2) walking at ``velocities`` (N, 2), as continuum
         crowds do (Treuille, Cooper and Popović 2006): each step of the grid costs the
@@ -427,7 +430,11 @@ class Navigation:
         :attr:`direction` (:attr:`distance` stays the walking distance, which says
         when a waypoint is reached). ``refresh``: measure the crowd afresh (False:
         reuse the step costs of the last call where there was one); with no
-        ``waypoints`` (an empty list) it only measures. The crowd calls
+        ``waypoints`` (an empty list) it only measures. ``delay``: (nz, nx) seconds a
+        metre that walking through each cell takes on top (moving obstacles there now:
+        the time until one has gone, over its width, so that crossing a standing tram
+        costs the wait for it to leave and a way round the end is taken when that is
+        sooner). The crowd calls
         this for a waypoint or two a frame (``SteeringSettings.replan_interval``;
         timings in benchmarks/bench_navigation.py)."""
         from scipy.sparse.csgraph import dijkstra
@@ -443,18 +450,19 @@ class Navigation:
         if not refresh and self._step_cost is not None:
             cost, graph = self._step_cost
         else:
-            cost, graph = self._measure(positions, velocities, free_speed, lo, hi, slowest)
+            cost, graph = self._measure(positions, velocities, free_speed, lo, hi, slowest, delay)
         if not len(ks):
             return                                       # measured only: the waypoints come later
         field = dijkstra(graph, directed=True, indices=self._start[ks]) + self._start_offset[ks, None]
         self.direction[ks] = self._first_steps(field.reshape(len(ks), nz, nx), cost)
 
-    def _measure(self, positions, velocities, free_speed, lo, hi, slowest):
+    def _measure(self, positions, velocities, free_speed, lo, hi, slowest, delay=None):
         """The crowd's fields and each move's cost (16, nz, nx) from them, with the
         graph of those costs (see :meth:`replan`)."""
         from scipy.sparse import csr_matrix
 
         self.density, self.flow = self.crowd_fields(positions, velocities)
+        extra = None if delay is None else np.pad(np.asarray(delay, np.float64).reshape(self.shape), 2)
         nz, nx = self.shape
         rho = np.pad(self.density, 2)
         fx, fz = (np.pad(self.flow[..., i], 2) for i in (0, 1))
@@ -465,7 +473,10 @@ class Navigation:
             along = 0.5 * ((fx[here] + fx[there]) * dx + (fz[here] + fz[there]) * dz) / (math.hypot(dz, dx)
                                                                                         * free_speed)
             speed = (1.0 - crowd) + crowd * np.clip(along, slowest, 1.0)
-            cost[m] = np.where(self._valid[m], self._length[m] / speed, np.inf)
+            step = self._length[m] / speed
+            if extra is not None:
+                step = step + self._length[m] * free_speed * 0.5 * (extra[here] + extra[there])
+            cost[m] = np.where(self._valid[m], step, np.inf)
         g = self._graph
         graph = csr_matrix((cost.ravel()[self._graph_slots], g.indices, g.indptr), shape=g.shape)
         self._step_cost = cost, graph

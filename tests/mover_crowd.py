@@ -55,3 +55,38 @@ def simulate_among_movers(clips, seconds=30.0, dt=1 / 30, seed=0, movers=carts_a
         o = crowd.overlaps()
         worst = max(worst, float(o.max()) if len(o) else 0.0)
     return pushed, len(hit), deepest, worst, n, int(crowd.goals_reached.sum())
+
+
+def standing_tram(wait: float = 60.0) -> Movers:
+    """A tram (2.4 x 16 m, 4 m/s, 1 m/s^2) that arrives at once at x = 0 on z = 0, stands
+    there ``wait`` seconds across the way between waypoints either side of it, and
+    drives on to x = 30 and back (2 s at each end)."""
+    return Movers(["box"], [[2.4, 16.0]], [[[-30, 0], [0, 0], [30, 0]]], [4.0], loop=False, accel=1.0,
+                  start=29.9, stops=[[(0, 2.0), (1, wait), (2, 2.0)]])
+
+
+def walk_past_a_tram(clips, wait=60.0, seconds=40.0, dt=1 / 30, seed=0, count=100, **steering):
+    """About ``count`` agents walking between four waypoints, two either side of a
+    tram standing ``wait`` seconds across the way (:func:`standing_tram`), with
+    navigation replanned round the crowd (a 28 m square, no other obstacles). Returns
+    the waypoints reached, the agents that reached none and the metres of push the
+    tram made."""
+    from runtime.navigation import Navigation, Obstacles
+
+    rng = np.random.default_rng(seed)
+    mv = standing_tram(wait)
+    bounds = (-14, -14, 14, 14)
+    nav = Navigation(Obstacles(), bounds, np.array([[0, -10], [0, 10], [-3, -11], [3, 11]], float), 0.5, 0.33)
+    pos = rng.uniform(-12, 12, (count, 2))
+    pos = pos[mv.obstacles(0.0).signed_distance(pos)[0] > 0.6]
+    n = len(pos)
+    crowd = Crowd(pos, 0.28, rng.uniform(1.0, 1.4, n), seed=seed, movers=mv, navigation=nav,
+                  settings=SteeringSettings(bounds=bounds, **steering))
+    loco = Locomotion([clips], np.zeros(n, np.int64), crowd.position, rng.uniform(-np.pi, np.pi, n))
+    crowd.position = loco.position
+    pushed = 0.0
+    for _ in range(int(seconds / dt)):
+        loco.update(dt, crowd.desired_velocity(dt, loco.heading, loco.last_displacement / dt))
+        pushed += float(crowd.mover_depth().sum())
+        crowd.resolve_overlaps()
+    return int(crowd.goals_reached.sum()), int((crowd.goals_reached == 0).sum()), pushed

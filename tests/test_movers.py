@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mover_crowd import SQUARE, simulate_among_movers, tram
+from mover_crowd import SQUARE, carts_and_robot, simulate_among_movers, standing_tram, tram, walk_past_a_tram
 
 from motions.defaults import default_clips
 from runtime.animation import LocomotionClips
@@ -215,6 +215,39 @@ def test_people_wait_at_the_kerb_for_a_tram_to_pass(clips):
     assert ours[5] >= 0.9 * aside[5]                  # waiting costs little of the walking
     # nobody left in the tram, not even where it drives out of the square past its edge
     assert ours[2] <= 1e-6 and aside[2] <= 1e-6
+
+
+def test_movers_say_how_long_they_will_be_where():
+    mv = standing_tram(60.0)                       # stands at x = 0 from about 0.1 s to 60 s
+    pts = np.array([[0.0, 0.0], [7.5, 0.0], [9.0, 0.0], [0.0, 5.0]])
+    seconds, width = mv.busy(1.0, pts, margin=0.3, horizon=20.0)
+    assert seconds[:2].tolist() == [20.0, 20.0] and seconds[2] == 0.0 and seconds[3] == 0.0
+    assert width.tolist() == [3.0, 3.0, 0.0, 0.0]
+    # at 58 s: 2 s more standing, then it drives on to +X: the way ahead is busy a while
+    seconds, _ = mv.busy(58.0, pts, margin=0.3, horizon=20.0)
+    assert 2.0 < seconds[0] < 8.0 and seconds[2] > 0.0
+    # on a grid, compiled (each mover visiting the cells round it) and on every centre
+    for make, t in ((standing_tram, 58.0), (carts_and_robot, 3.0), (carts_and_robot, 31.7)):
+        m = make()
+        got = m.busy_grid(t, (-14, -14), 0.5, (57, 61), 0.33)
+        m.backend = "numpy"
+        want = m.busy_grid(t, (-14, -14), 0.5, (57, 61), 0.33)
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
+        assert (want[0] > 0).sum() > 50
+
+
+def test_plans_go_round_a_standing_tram(clips):
+    # 100 agents between waypoints either side of a tram standing 60 s across their way:
+    # the replanning counts the tram's next 20 s (the default) against not at all
+    blind = walk_past_a_tram(clips, mover_plan=0.0)
+    ours = walk_past_a_tram(clips)
+    print(f"\nplans counting a tram standing 60 s: {ours[0]} waypoints reached, {ours[1]} agents none, "
+          f"pushed {ours[2]:.1f} m; not counting it: {blind[0]}, {blind[1]}, {blind[2]:.1f} m")
+    assert ours[0] >= 1.5 * blind[0]
+    assert ours[1] <= 2 and blind[1] >= 10
+    assert ours[2] <= 0.5 * blind[2]
+    with pytest.raises(CrowdError):
+        SteeringSettings(mover_plan=-1.0)
 
 
 def test_a_mover_driving_out_of_the_ground_slides_a_body_along_its_edge():
