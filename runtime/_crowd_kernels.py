@@ -2,7 +2,9 @@
 :class:`runtime.locomotion.Locomotion`; for :class:`runtime.crowd.Crowd`, the
 neighbour search, the neighbour terms of the steering (predictive avoidance,
 separation, passing on the right, the headway speed), the groups' places and the
-overlap projection with its pair search.
+overlap projection with its pair search; for :class:`runtime.movers.Movers`, the
+time to collision over the pieces of the horizon and the cells each mover will
+cover on the planning grid.
 
 Each kernel is a line-by-line port of the numpy reference it replaces, one loop over
 characters (or pairs), written by hand because no library does these steps: numpy

@@ -25,8 +25,10 @@ the time to collision with each mover near them, following its way as it turns a
 stops (:meth:`Movers.time_to_collision` with a ``step``), step aside from its path, or
 wait for it to pass where walking on would meet it and standing would not; they keep
 their personal space from it, and the overlap projection moves any body still inside
-one back onto its surface (a mover is never pushed). The flow fields do not know
-them: a mover crosses the ways, it does not block them.
+one back onto its surface (a mover is never pushed; where the ground's edge keeps a
+body in, it slides along the edge). With navigation, the replanning counts the
+seconds each mover will be in each cell (:meth:`Movers.busy_grid`), so that ways go
+round a standing tram rather than waiting at its side.
 
 In a scene file (:func:`runtime.navigation.read_scene`)::
 
@@ -98,8 +100,7 @@ def rounded_path(points: np.ndarray, loop: bool, radius: float) -> tuple[np.ndar
         arc = np.hstack([arc, tan])
         pieces[k] = (arc[:steps // 2], arc[steps // 2], arc[steps // 2 + 1:])
     out, mark = [], []
-    order = list(range(n))
-    for k in order:
+    for k in range(n):
         if k in pieces:
             before, middle, after = pieces[k]
             if not (loop and k == 0):
