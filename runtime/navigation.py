@@ -260,7 +260,7 @@ _MOVES = _grid_moves()
 class Navigation:
     """Flow fields to ``waypoints`` (K, 2) around ``obstacles`` inside ``bounds`` (xmin,
     zmin, xmax, zmax) on a ``cell``-metre grid whose cells within ``clearance`` of an
-    obstacle are blocked (see the module doc). ``dwell``: (K, 2) [min, max] seconds an
+    obstacle or of the bounds' edge are blocked (see the module doc). ``dwell``: (K, 2) [min, max] seconds an
     agent stands at each waypoint before walking on (None: none)."""
 
     def __init__(self, obstacles: Obstacles, bounds, waypoints, cell: float = 0.5, clearance: float = 0.35,
@@ -287,7 +287,11 @@ class Navigation:
         self.centres = centres
         sd, _ = obstacles.signed_distance(centres)
         self.clearance_field = sd.reshape(nz, nx)          # signed distance at each cell centre
-        free = (sd > clearance).reshape(nz, nx)
+        # the ground's edge bounds the bodies as a wall does: a slot narrower than a body
+        # between an obstacle and the edge is no way through
+        edge = np.minimum(np.minimum(centres[:, 0] - b[0], b[2] - centres[:, 0]),
+                          np.minimum(centres[:, 1] - b[1], b[3] - centres[:, 1]))
+        free = ((sd > clearance) & (edge > clearance)).reshape(nz, nx)
         self.free = free
         wd, _ = obstacles.signed_distance(wp)
         bad = np.flatnonzero(wd <= clearance)

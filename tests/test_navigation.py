@@ -440,3 +440,16 @@ def test_replanning_sends_a_crowd_from_a_jammed_gap_to_a_wider_one(clips):
     assert wide[0.0] == 0                        # the shortest ways all lead through the narrow gap
     assert wide[2.0] >= 10
     assert reached[2.0] >= 1.5 * reached[0.0], reached
+
+
+def test_the_grounds_edge_is_a_wall_for_the_plans():
+    # a fence from x = 8.5 to the edge but for a slot: 0.5 m (no body fits) or 1.5 m
+    def way(end):
+        half = 0.5 * (end - 8.5)
+        fence = Obstacles(np.zeros((0, 4)), np.array([[8.5 + half, 0.0, half, 0.15, 0.0, 1.0]]))
+        nav = Navigation(fence, (-16, -16, 16, 16), np.array([[14.0, -5.0], [14.0, 5.0]]), 0.5, 0.33)
+        d, _ = nav.sample(np.array([[14.0, -5.0]]), np.array([1]))
+        return float(d[0])
+    round_the_end = 2 * np.hypot(14.0 - 8.5, 5.0)
+    assert way(15.5) >= round_the_end - 0.5             # the 0.5 m slot at the edge is no way
+    assert way(14.5) < 11.0                             # the 1.5 m one is
