@@ -95,9 +95,9 @@ class SteeringSettings:
     mover_plan: seconds: with navigation, the replanning counts the movers' next
         seconds: a cell costs the time a mover will be there in them, over its width,
         on top of the walk. 100 agents between waypoints either side of a tram
-        standing 60 s across their way, 40 s, eight seeds: 1,467 waypoints reached and
+        standing 60 s across their way, 40 s, eight seeds: 1,475 waypoints reached and
         2 agents none, against 745 and 199 with plans blind to it; standing 8 s, 60 s:
-        2,551 against 2,048 (benchmarks/bench_navigation.py section 5). 0: the plans
+        2,546 against 2,048 (benchmarks/bench_navigation.py section 5). 0: the plans
         do not know them.
     mover_step: seconds: agents foresee a mover's way as it is (it turns, slows,
         stops: :meth:`runtime.movers.Movers.time_to_collision`), piece by piece of this
