@@ -839,9 +839,7 @@ class Crowd:
         on_x = (p[:, 0] <= b[0] + r + 1e-9) | (p[:, 0] >= b[2] - r - 1e-9)     # at a left or right bound
         tangent = np.where(on_x[:, None], [0.0, 1.0], [1.0, 0.0])
         steps = np.arange(self.SLIDE_STEP, self.SLIDE_REACH + 1e-9, self.SLIDE_STEP)
-        offsets = np.concatenate([steps, -steps])                             # (S,) nearest first by |s|
-        order = np.argsort(np.abs(offsets), kind="stable")
-        offsets = offsets[order]
+        offsets = np.stack([steps, -steps], 1).ravel()                        # (S,) nearest first
         cand = p[:, None, :] + offsets[None, :, None] * tangent[:, None, :]    # (K, S, 2)
         lo = np.array(b[:2])[None, None] + r[:, None, None]
         hi = np.array(b[2:])[None, None] - r[:, None, None]

@@ -260,8 +260,8 @@ _MOVES = _grid_moves()
 class Navigation:
     """Flow fields to ``waypoints`` (K, 2) around ``obstacles`` inside ``bounds`` (xmin,
     zmin, xmax, zmax) on a ``cell``-metre grid whose cells within ``clearance`` of an
-    obstacle or of the bounds' edge are blocked (see the module doc). ``dwell``: (K, 2) [min, max] seconds an
-    agent stands at each waypoint before walking on (None: none)."""
+    obstacle or of the bounds' edge are blocked (see the module doc). ``dwell``: (K, 2)
+    [min, max] seconds an agent stands at each waypoint before walking on (None: none)."""
 
     def __init__(self, obstacles: Obstacles, bounds, waypoints, cell: float = 0.5, clearance: float = 0.35,
                  dwell=None):
@@ -283,8 +283,6 @@ class Navigation:
         gx = b[0] + cell * np.arange(nx)
         gz = b[1] + cell * np.arange(nz)
         centres = np.stack(np.meshgrid(gx, gz), -1).reshape(-1, 2)       # row-major (z, x)
-        #: (nz * nx, 2) the cells' centres, row-major (z, x)
-        self.centres = centres
         sd, _ = obstacles.signed_distance(centres)
         self.clearance_field = sd.reshape(nz, nx)          # signed distance at each cell centre
         # the ground's edge bounds the bodies as a wall does: a slot narrower than a body
@@ -435,10 +433,10 @@ class Navigation:
         when a waypoint is reached). ``refresh``: measure the crowd afresh (False:
         reuse the step costs of the last call where there was one); with no
         ``waypoints`` (an empty list) it only measures. ``delay``: (nz, nx) seconds a
-        metre that walking through each cell takes on top (moving obstacles there now:
-        the time until one has gone, over its width, so that crossing a standing tram
-        costs the wait for it to leave and a way round the end is taken when that is
-        sooner). The crowd calls
+        metre that walking through each cell takes on top (moving obstacles: the
+        seconds one will be there in the coming ones, over its width, so that crossing
+        a standing tram costs the wait for it and a way round its end is taken when
+        that is sooner). The crowd calls
         this for a waypoint or two a frame (``SteeringSettings.replan_interval``;
         timings in benchmarks/bench_navigation.py)."""
         from scipy.sparse.csgraph import dijkstra
