@@ -502,15 +502,19 @@ class Crowd:
         # not (it passes in front, or drives away ahead): slow down to let it pass.
         reach = r + s.personal_space
         walk, _ = self.movers.time_to_collision(t, p, pref[close], reach, horizon, s.mover_step)
-        stand, _ = self.movers.time_to_collision(t, p, np.zeros_like(p), reach, horizon, s.mover_step)
-        wait = np.isfinite(walk) & np.isinf(stand)
+        ahead = np.flatnonzero(np.isfinite(walk).any(axis=1))       # only they could wait
+        if not len(ahead):
+            return None
+        stand, _ = self.movers.time_to_collision(t, p[ahead], np.zeros((len(ahead), 2)), reach[ahead],
+                                                 horizon, s.mover_step)
+        wait = np.isfinite(walk[ahead]) & np.isinf(stand)
         if not wait.any():
             return None
-        soon = np.where(wait, walk, np.inf).min(axis=1)
+        soon = np.where(wait, walk[ahead], np.inf).min(axis=1)
         lead = min(0.5, 0.5 * s.mover_wait)
         f = np.clip((soon - lead) / (s.mover_wait - lead), 0.0, 1.0)
         keep = f < 1.0
-        return close[keep], f[keep]
+        return close[ahead[keep]], f[keep]
 
     def mover_depth(self) -> np.ndarray:
         """(N,) metres each body reaches into a mover now (0 outside all of them)."""

@@ -218,8 +218,9 @@ class Movers:
         self._last = None
         self._last_obstacles = None
         self._last_pieces = None
-        #: "numba": the time to collision by a compiled kernel (the default); "numpy":
-        #: the reference it is tested against. The same result.
+        #: "numba": the time to collision and the planning grid's busy seconds by
+        #: compiled kernels (the default); "numpy": the references they are tested
+        #: against. The same result.
         self.backend = "numba"
         # Each route: the path with its corners rounded, as segments (closing the loop
         # where it loops), their lengths and the arc length at each segment's start,
@@ -308,7 +309,7 @@ class Movers:
             d = (u - g["u0"][j]) % route
             if d < g["dist"][j] or (d == 0 and g["dist"][j] == route):
                 tm, ramp, peak, dist = g["tm"][j], g["ramp"][j], g["peak"][j], g["dist"][j]
-                a = peak / ramp if ramp > 0 else 0.0
+                a = float(self.accel[i]) if ramp > 0 else 0.0
                 if ramp > 0 and d < 0.5 * a * ramp * ramp:
                     tau = math.sqrt(2.0 * d / a)
                 elif ramp > 0 and d > dist - 0.5 * a * ramp * ramp:
@@ -352,7 +353,7 @@ class Movers:
         tau = np.mod(times + self._offset[None], self.period[None])                 # (K, M)
         j = np.maximum((g["t0"][None] <= tau[..., None]).sum(axis=-1) - 1, 0)
         ramp, peak = g["ramp"][rows, j], g["peak"][rows, j]
-        accel = np.where(ramp > 0, peak / np.maximum(ramp, 1e-12), 0.0)
+        accel = np.where(ramp > 0, self.accel[None], 0.0)
         d, v = _along(tau - g["t0"][rows, j], g["tm"][rows, j], ramp, peak, accel, g["dist"][rows, j])
         u = np.mod(g["u0"][rows, j] + d, self._route[None])
         back = ~self.loop[None] & (u > self.length[None])          # there and back: coming back
